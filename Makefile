@@ -1,0 +1,28 @@
+# The two commands of the contract: `make run` and `make test` (see README).
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: run test validate bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[test]"
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/mpsflow run dam_break_2d --out runs/dam_break_2d --force
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+validate: $(STAMP)
+	$(BIN)/python -m mpsflow.validate
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench.py --quick
+
+clean:
+	rm -rf runs

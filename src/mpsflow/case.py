@@ -1,0 +1,376 @@
+"""Case files: TOML in, a validated, fully resolved :class:`Case` out.
+
+Every key has a type and (where sensible) a default; unknown keys are refused.
+Errors are one line naming the dotted key and the value (``time.end = -1``).
+Built-in cases live in ``mpsflow/cases/*.toml``.
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .errors import CaseError
+
+Vec = list[float]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, validate_default=True)
+
+
+class CaseInfo(_Section):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$")
+    dim: Literal[2, 3]
+    description: str = ""
+    validation: Literal["none", "martin_moyce", "hydrostatic"] = "none"
+
+
+class Particles(_Section):
+    spacing: float = Field(gt=0, allow_inf_nan=False)
+    max_count: int = Field(default=5_000_000, gt=0)
+
+
+class Block(_Section):
+    min: Vec
+    max: Vec
+
+
+class Fluid(_Section):
+    density: float = Field(default=1000.0, gt=0, allow_inf_nan=False)
+    viscosity: float = Field(default=1.0e-6, ge=0, allow_inf_nan=False)  # kinematic, m^2/s
+    block: list[Block] = Field(default_factory=list)
+
+
+class Tank(_Section):
+    min: Vec
+    max: Vec
+    open_top: bool = True
+    wall_layers: int = Field(default=2, ge=1, le=6)
+    dummy_layers: int = Field(default=2, ge=0, le=6)
+
+
+class Obstacle(_Section):
+    min: Vec
+    max: Vec
+
+
+class Physics(_Section):
+    gravity: Vec
+
+
+class Time(_Section):
+    end: float = Field(gt=0, allow_inf_nan=False)
+    dt: Union[Literal["auto"], float] = "auto"
+    courant: float = Field(default=0.2, gt=0, le=1.0)
+    dt_max: float = Field(default=1.0e-3, gt=0, allow_inf_nan=False)
+
+    @field_validator("dt")
+    @classmethod
+    def _positive_dt(cls, v):
+        if isinstance(v, float) and not (v > 0 and math.isfinite(v)):
+            raise ValueError("must be 'auto' or a positive number")
+        return v
+
+
+class Solver(_Section):
+    method: Literal["mps", "shell"] = "mps"
+    # MPS model constants (Koshizuka & Oka 1996 defaults), radii in units of l0
+    re_number_density: float = Field(default=2.1, gt=1.0, le=5.0)
+    re_gradient: float = Field(default=2.1, gt=1.0, le=5.0)
+    re_laplacian: float = Field(default=3.1, gt=1.0, le=5.0)
+    surface_threshold: float = Field(default=0.97, gt=0, lt=1.0)  # beta
+    relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
+    compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
+    collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
+    restitution: float = Field(default=0.2, ge=0, le=1.0)
+    clamp_negative_pressure: bool = True
+    tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
+    max_iterations: int = Field(default=5000, gt=0)
+    preconditioner: Literal["jacobi", "ic0", "amg"] = "jacobi"
+    neighbor_skin: float = Field(default=0.4, ge=0, le=2.0)  # Verlet skin, in l0
+
+
+class Output(_Section):
+    interval: float = Field(default=0.02, gt=0, allow_inf_nan=False)
+    vtu: bool = True
+    animation: bool = True
+    plot: bool = True
+    progress: bool = True
+
+
+class Probe(_Section):
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$")
+    kind: str
+    at: Vec | None = None
+    axis: int | None = None
+    component: int | None = None
+    interval: float | None = Field(default=None, gt=0)
+
+
+class Case(_Section):
+    case: CaseInfo
+    particles: Particles | None = None
+    fluid: Fluid | None = None
+    tank: Tank | None = None
+    obstacle: list[Obstacle] = Field(default_factory=list)
+    physics: Physics
+    time: Time
+    solver: Solver = Field(default_factory=Solver)
+    output: Output = Field(default_factory=Output)
+    probe: list[Probe] = Field(default_factory=list)
+    shell: Any | None = None  # validated by mpsflow.shell.config when method = "shell"
+
+    @property
+    def dim(self) -> int:
+        return self.case.dim
+
+    def to_dict(self) -> dict:
+        d = self.model_dump(mode="python", exclude_none=True)
+        if self.shell is not None and hasattr(self.shell, "model_dump"):
+            d["shell"] = self.shell.model_dump(mode="python", exclude_none=True)
+        return d
+
+
+FLUID_PROBES = ("pressure", "height", "front")
+
+
+# ----------------------------------------------------------------------------- loading
+
+def builtin_cases() -> dict[str, Path]:
+    """Names and paths of the cases shipped inside the package."""
+    root = resources.files("mpsflow") / "cases"
+    return {Path(p.name).stem: Path(str(p)) for p in root.iterdir() if p.name.endswith(".toml")}
+
+
+def _describe(path: Path) -> str:
+    try:
+        return tomllib.loads(path.read_text()).get("case", {}).get("description", "")
+    except Exception:  # a broken built-in must not break the listing
+        return "(unreadable)"
+
+
+def list_cases() -> list[tuple[str, str]]:
+    return [(name, _describe(p)) for name, p in sorted(builtin_cases().items())]
+
+
+def _read_toml(path: Path) -> dict:
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise CaseError(f"cannot read case file {path}: {e.strerror}") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise CaseError(f"case file {path}: TOML syntax error: {e}") from None
+    except UnicodeDecodeError:
+        raise CaseError(f"case file {path}: not UTF-8 text") from None
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """``"time.end=0.5"`` -> ("time.end", 0.5). Values are TOML; bare words are strings."""
+    if "=" not in item:
+        raise CaseError(f"--set {item!r}: expected KEY=VALUE")
+    key, raw = item.split("=", 1)
+    key = key.strip()
+    if not key or any(not part for part in key.split(".")):
+        raise CaseError(f"--set {item!r}: bad key {key!r}")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
+
+
+def apply_override(data: dict, key: str, value: Any) -> None:
+    """Set ``data[a][b][c] = value`` for ``key = "a.b.c"``; integers index arrays of tables."""
+    parts = key.split(".")
+    node: Any = data
+    for i, part in enumerate(parts[:-1]):
+        if isinstance(node, list):
+            if not part.isdigit() or int(part) >= len(node):
+                raise CaseError(f"--set {key}: no item {part!r} in '{'.'.join(parts[:i])}'")
+            node = node[int(part)]
+            continue
+        if part not in node:
+            node[part] = {}
+        elif not isinstance(node[part], (dict, list)):
+            raise CaseError(f"--set {key}: '{'.'.join(parts[: i + 1])}' is not a table")
+        node = node[part]
+    last = parts[-1]
+    if isinstance(node, list):
+        if not last.isdigit() or int(last) >= len(node):
+            raise CaseError(f"--set {key}: no item {last!r}")
+        node[int(last)] = value
+    else:
+        node[last] = value
+
+
+def _loc(loc: tuple) -> str:
+    return ".".join(str(x) for x in loc if not (isinstance(x, str) and x in ("float", "literal['auto']", "function-after[_positive_dt(), float]")))
+
+
+def _lookup(data: Any, loc: tuple) -> Any:
+    node = data
+    for part in loc:
+        try:
+            node = node[part]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return node
+
+
+def _format_validation_error(err: ValidationError, data: dict) -> str:
+    e = err.errors()[0]
+    loc = tuple(x for x in e["loc"] if not (isinstance(x, str) and ("[" in x or "(" in x)))
+    key = ".".join(str(x) for x in loc)
+    if e["type"] == "extra_forbidden":
+        return f"unknown key '{key}' (value {e.get('input')!r})"
+    if e["type"] == "missing":
+        return f"missing key '{key}'"
+    value = _lookup(data, loc)
+    msg = e["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    return f"case key '{key}' = {value!r}: {msg}"
+
+
+def load_case(source: str | Path | dict, overrides: list[str] | dict | None = None) -> Case:
+    """Load a built-in case by name, a ``.toml`` path, or a dict; apply overrides; validate.
+
+    ``overrides`` is a list of ``"dotted.key=value"`` strings or a dict ``{dotted.key: value}``.
+    Raises :class:`CaseError` with a one-line message on any problem.
+    """
+    if isinstance(source, dict):
+        data = source
+        import copy
+
+        data = copy.deepcopy(source)
+    else:
+        s = str(source)
+        path = Path(s)
+        if s.endswith(".toml") or path.exists():
+            if not path.is_file():
+                raise CaseError(f"case file not found: {s}")
+            data = _read_toml(path)
+        else:
+            cases = builtin_cases()
+            if s not in cases:
+                raise CaseError(f"unknown case {s!r}; built-in cases: {', '.join(sorted(cases))}")
+            data = _read_toml(cases[s])
+    items = overrides.items() if isinstance(overrides, dict) else [parse_override(o) for o in (overrides or [])]
+    for key, value in items:
+        apply_override(data, key, value)
+    try:
+        case = Case.model_validate(data)
+    except ValidationError as err:
+        raise CaseError(_format_validation_error(err, data)) from None
+    _validate_method_sections(case, data)
+    _check_geometry(case)
+    return case
+
+
+def _validate_method_sections(case: Case, data: dict) -> None:
+    if case.solver.method == "shell":
+        if case.shell is None:
+            raise CaseError("missing table '[shell]' for solver.method = 'shell'")
+        from .shell.config import ShellSection  # noqa: PLC0415
+
+        try:
+            case.shell = ShellSection.model_validate(data["shell"])
+        except ValidationError as err:
+            msg = _format_validation_error(err, data["shell"])
+            raise CaseError(msg.replace("'", "'shell.", 1)) from None
+        return
+    if case.shell is not None:
+        raise CaseError(f"table '[shell]' is only for solver.method = 'shell' (solver.method = {case.solver.method!r})")
+    for name in ("particles", "fluid", "tank"):
+        if getattr(case, name) is None:
+            raise CaseError(f"missing table '[{name}]' for solver.method = {case.solver.method!r}")
+
+
+def _vec(key: str, v: list[float], dim: int) -> None:
+    if len(v) != dim:
+        raise CaseError(f"case key '{key}' = {v!r}: needs {dim} components (case.dim = {dim})")
+    if not all(math.isfinite(x) for x in v):
+        raise CaseError(f"case key '{key}' = {v!r}: components must be finite")
+
+
+def _box(key: str, lo: list[float], hi: list[float], dim: int) -> None:
+    _vec(f"{key}.min", lo, dim)
+    _vec(f"{key}.max", hi, dim)
+    if any(a >= b for a, b in zip(lo, hi)):
+        raise CaseError(f"case key '{key}' = min {lo!r}, max {hi!r}: min must be below max in every axis")
+
+
+def _overlap(lo1, hi1, lo2, hi2, tol) -> bool:
+    return all(a1 < b2 - tol and a2 < b1 - tol for a1, b1, a2, b2 in zip(lo1, hi1, lo2, hi2))
+
+
+def _check_geometry(case: Case) -> None:
+    dim = case.dim
+    _vec("physics.gravity", case.physics.gravity, dim)
+    if case.solver.method == "shell":
+        return
+    l0 = case.particles.spacing
+    tank = case.tank
+    _box("tank", tank.min, tank.max, dim)
+    if not case.fluid.block:
+        raise CaseError("case key 'fluid.block' = []: at least one fluid block is needed")
+    tol = 1e-9 * max(1.0, *[abs(x) for x in tank.max])
+    count = 0.0
+    for i, b in enumerate(case.fluid.block):
+        _box(f"fluid.block.{i}", b.min, b.max, dim)
+        if any(lo < tlo - tol or hi > thi + tol for lo, hi, tlo, thi in zip(b.min, b.max, tank.min, tank.max)):
+            raise CaseError(f"case key 'fluid.block.{i}' = min {b.min!r}, max {b.max!r}: outside the tank {tank.min!r}..{tank.max!r}")
+        for k, ob in enumerate(case.obstacle):
+            if _overlap(b.min, b.max, ob.min, ob.max, tol):
+                raise CaseError(f"case key 'fluid.block.{i}' = min {b.min!r}, max {b.max!r}: overlaps obstacle.{k} {ob.min!r}..{ob.max!r}")
+        count += math.prod((hi - lo) / l0 for lo, hi in zip(b.min, b.max))
+    for k, ob in enumerate(case.obstacle):
+        _box(f"obstacle.{k}", ob.min, ob.max, dim)
+        if any(lo < tlo - tol or hi > thi + tol for lo, hi, tlo, thi in zip(ob.min, ob.max, tank.min, tank.max)):
+            raise CaseError(f"case key 'obstacle.{k}' = min {ob.min!r}, max {ob.max!r}: outside the tank")
+    if count < 1:
+        raise CaseError(f"case key 'particles.spacing' = {l0!r}: larger than the fluid blocks (no particle fits)")
+    layers = tank.wall_layers + tank.dummy_layers
+    shell_count = math.prod((hi - lo) / l0 + 2 * layers for lo, hi in zip(tank.min, tank.max)) - math.prod(
+        (hi - lo) / l0 for lo, hi in zip(tank.min, tank.max))
+    total = count + shell_count
+    if total > case.particles.max_count:
+        raise CaseError(
+            f"case key 'particles.spacing' = {l0!r}: about {total:.3g} particles (~{total * 1.0e-6:.3g} GB), "
+            f"above particles.max_count = {case.particles.max_count}; raise it to run anyway")
+    for i, p in enumerate(case.probe):
+        if p.kind not in FLUID_PROBES:
+            raise CaseError(f"case key 'probe.{i}.kind' = {p.kind!r}: one of {', '.join(FLUID_PROBES)}")
+        if p.kind == "pressure":
+            if p.at is None:
+                raise CaseError(f"missing key 'probe.{i}.at' for a pressure probe")
+            _vec(f"probe.{i}.at", p.at, dim)
+            pts = p.at
+            lo = [t - layers * l0 for t in tank.min]
+            hi = [t + layers * l0 for t in tank.max]
+        elif p.kind == "height":
+            if p.at is None:
+                raise CaseError(f"missing key 'probe.{i}.at' for a height probe")
+            _vec(f"probe.{i}.at", p.at, dim - 1)
+            pts, lo, hi = p.at, tank.min[:-1], tank.max[:-1]
+        else:
+            ax = 0 if p.axis is None else p.axis
+            if not 0 <= ax < dim:
+                raise CaseError(f"case key 'probe.{i}.axis' = {p.axis!r}: must be 0..{dim - 1}")
+            continue
+        if any(x < a - tol or x > b + tol for x, a, b in zip(pts, lo, hi)):
+            raise CaseError(f"case key 'probe.{i}.at' = {p.at!r}: outside the domain {lo!r}..{hi!r}")
+
+
+def dump_case(case: Case) -> str:
+    """The fully resolved case as TOML text (defaults filled in)."""
+    import tomli_w
+
+    return tomli_w.dumps(case.to_dict())

@@ -1,0 +1,63 @@
+"""Animation of the particles coloured by pressure (MP4 through imageio-ffmpeg's ffmpeg, else GIF)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib import animation  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .atomic import atomic_path  # noqa: E402
+
+
+def write_animation(frames, out_dir, stem="animation", title="", label="pressure [Pa]", fps=25) -> Path:
+    """``frames``: list of (time, points (N,2), scalar (N,), kind (N,) or None). Returns the file written."""
+    out_dir = Path(out_dir)
+    allpts = np.concatenate([f[1] for f in frames])
+    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+    span = np.maximum(hi - lo, 1e-12)
+    vals = np.concatenate([f[2] for f in frames])
+    vmax = float(np.percentile(vals, 99.5)) if vals.size else 1.0
+    vmax = vmax if vmax > 0 else 1.0
+    aspect = span[1] / span[0]
+    fig, ax = plt.subplots(figsize=(8, max(2.5, min(8, 8 * aspect)) + 0.6), dpi=100)
+    ax.set_xlim(lo[0] - 0.02 * span[0], hi[0] + 0.02 * span[0])
+    ax.set_ylim(lo[1] - 0.02 * span[1], hi[1] + 0.02 * span[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("vertical [m]")
+    npts = max(len(f[1]) for f in frames)
+    size = max(0.5, min(20.0, 2.0e4 / npts))
+    sc = ax.scatter(frames[0][1][:, 0], frames[0][1][:, 1], c=frames[0][2], s=size, cmap="viridis",
+                    vmin=0.0, vmax=vmax, linewidths=0)
+    fig.colorbar(sc, ax=ax, label=label, shrink=0.8)
+    ttl = ax.set_title(title)
+    fig.tight_layout()
+
+    def update(k):
+        t, pts, val = frames[k][0], frames[k][1], frames[k][2]
+        sc.set_offsets(pts)
+        sc.set_array(val)
+        ttl.set_text(f"{title}  t = {t:.3f} s")
+        return sc, ttl
+
+    anim = animation.FuncAnimation(fig, update, frames=len(frames), blit=False)
+    try:
+        import imageio_ffmpeg
+
+        matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+        path = out_dir / f"{stem}.mp4"
+        writer = animation.FFMpegWriter(fps=fps, codec="libx264", extra_args=["-pix_fmt", "yuv420p"])
+        with atomic_path(path) as tmp:
+            anim.save(str(tmp) + ".mp4", writer=writer)
+            Path(str(tmp) + ".mp4").replace(tmp)
+    except Exception:  # no usable ffmpeg: fall back to GIF
+        path = out_dir / f"{stem}.gif"
+        with atomic_path(path) as tmp:
+            anim.save(str(tmp) + ".gif", writer=animation.PillowWriter(fps=fps))
+            Path(str(tmp) + ".gif").replace(tmp)
+    plt.close(fig)
+    return path

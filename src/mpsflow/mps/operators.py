@@ -1,0 +1,200 @@
+"""MPS discrete operators, one formula per function (seed eqs 18, 19 and the weight function).
+
+All kernels loop over a CSR neighbour list (``ptr``, ``idx`` from
+:class:`mpsflow.neighbors.NeighborList`) and test the true distance against their
+own radius ``re``; ``period`` gives the periodic lengths (0 = open axis).
+``src`` masks the particles that contribute, ``dst`` the particles computed.
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from ..neighbors import min_image
+
+
+@nb.njit(cache=True, inline="always")
+def weight(r, re):
+    """MPS weight w(r) = re/r - 1 for 0 < r < re, else 0 (Koshizuka & Oka 1996)."""
+    if r < re and r > 0.0:
+        return re / r - 1.0
+    return 0.0
+
+
+def lattice_constants(dim: int, re: float, spacing: float = 1.0) -> tuple[float, float]:
+    """Reference number density n0 = sum_j w(|r_j|) and lambda (seed eq 18) on a full lattice.
+
+    lambda = sum_j |r_j|^2 w(|r_j|) / sum_j w(|r_j|), over the square/cubic lattice of
+    spacing l0 around a particle (the initial arrangement).
+    """
+    m = int(np.ceil(re / spacing)) + 1
+    g = np.arange(-m, m + 1) * spacing
+    pts = np.stack(np.meshgrid(*([g] * dim), indexing="ij"), axis=-1).reshape(-1, dim)
+    r = np.sqrt((pts**2).sum(axis=1))
+    r = r[(r > 0) & (r < re)]
+    w = re / r - 1.0
+    n0 = float(w.sum())
+    lam = float((r**2 * w).sum() / n0)
+    return n0, lam
+
+
+@nb.njit(cache=True, parallel=True)
+def number_density(pos, ptr, idx, re, period):
+    """Particle number density n_i = sum_{j != i} w(|r_ij|) (all particle kinds)."""
+    n, dim = pos.shape
+    out = np.zeros(n)
+    for i in nb.prange(n):
+        s = 0.0
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            r2 = 0.0
+            for a in range(dim):
+                d = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += d * d
+            s += weight(np.sqrt(r2), re)
+        out[i] = s
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
+    """Laplacian model, seed eq 18: <lap phi>_i = (2d / (lambda n0)) sum_j (phi_j - phi_i) w(r_ij).
+
+    ``coef`` = 2d/(lambda n0); ``phi`` is (N, k) (k components); rows not in ``dst`` are 0.
+    """
+    n, dim = pos.shape
+    k = phi.shape[1]
+    out = np.zeros((n, k))
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                d = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += d * d
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            for c in range(k):
+                out[i, c] += (phi[j, c] - phi[i, c]) * w
+        for c in range(k):
+            out[i, c] *= coef
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
+    """Gradient model, seed eq 19: <grad phi>_i = (d/n0) sum_j (phi_j - phi^_i) r_ij / |r_ij|^2 w(r_ij).
+
+    ``coef`` = d/n0. With ``use_min`` phi^_i = min(phi_i, min_j phi_j) over the
+    neighbours within re (Koshizuka & Oka's stabilised pressure gradient, always
+    repulsive); otherwise phi^_i = phi_i, the plain eq 19.
+    """
+    n, dim = pos.shape
+    out = np.zeros((n, dim))
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        d = np.empty(dim)  # per-thread scratch (allocated inside the parallel loop)
+        ref = phi[i]
+        if use_min:
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j] or phi[j] >= ref:
+                    continue
+                r2 = 0.0
+                for a in range(dim):
+                    dd = min_image(pos[j, a] - pos[i, a], period[a])
+                    r2 += dd * dd
+                if r2 < re * re:
+                    ref = phi[j]
+        g = np.zeros(dim)
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                dd = min_image(pos[j, a] - pos[i, a], period[a])
+                d[a] = dd
+                r2 += dd * dd
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            f = (phi[j] - ref) * w / r2
+            for a in range(dim):
+                g[a] += f * d[a]
+        for a in range(dim):
+            out[i, a] = coef * g[a]
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
+    """Collision model: particles of ``moving`` closer than ``dist`` and approaching exchange
+    momentum with restitution e (equal masses, as in Koshizuka lab's MPS-Basic); positions
+    move by dt times the velocity change. Jacobi-style (reads the old velocities), so the
+    result does not depend on the order of the particles. Returns the number of contacts."""
+    n, dim = pos.shape
+    newv = vel.copy()
+    hits = np.zeros(n, np.int64)
+    for i in nb.prange(n):
+        if not moving[i]:
+            continue
+        e = np.empty(dim)  # per-thread scratch
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not (moving[j] or solid[j]):
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                dd = min_image(pos[j, a] - pos[i, a], period[a])
+                e[a] = dd
+                r2 += dd * dd
+            if r2 >= dist * dist or r2 == 0.0:
+                continue
+            r = np.sqrt(r2)
+            vn = 0.0
+            for a in range(dim):
+                e[a] /= r
+                vn += (vel[i, a] - vel[j, a]) * e[a]
+            if vn > 0.0:
+                imp = 0.5 * (1.0 + restitution) * vn
+                for a in range(dim):
+                    newv[i, a] -= imp * e[a]
+                hits[i] += 1
+    for i in nb.prange(n):
+        if moving[i]:
+            for a in range(dim):
+                pos[i, a] += (newv[i, a] - vel[i, a]) * dt
+                vel[i, a] = newv[i, a]
+    return hits.sum()
+
+
+@nb.njit(cache=True, parallel=True)
+def weighted_average(points, pos, values, re, src, period):
+    """MPS-weighted mean of ``values`` over ``src`` particles within re of each point
+    (sum w v / sum w; 0 where no particle is near). Used by pressure probes."""
+    m = points.shape[0]
+    n, dim = pos.shape
+    out = np.zeros(m)
+    for p in range(m):
+        num = np.zeros(n)
+        den = np.zeros(n)
+        for i in nb.prange(n):
+            if not src[i]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                d = min_image(pos[i, a] - points[p, a], period[a])
+                r2 += d * d
+            w = weight(np.sqrt(r2), re)
+            num[i] = w * values[i]
+            den[i] = w
+        s = den.sum()
+        out[p] = num.sum() / s if s > 0 else 0.0
+    return out

@@ -1,0 +1,167 @@
+"""The MPS semi-implicit step (seed sections 16-24), mapping the state at t[n] to t[n+1].
+
+    V* = V[n] + tau (nu <lap V[n]> + g)              (eq 23, Laplacian model eq 18)
+    U* = U[n] + tau V*                               (eq 24)
+    collision of particles closer than 0.5 l0
+    solve eq 41 for P* at U* (free surface: n* < beta n0 -> P* = 0)
+    V' = -(tau/rho0) <grad P*>_{U*}                  (eqs 26, 31; gradient model eq 19)
+    V[n+1] = V* + V',  U[n+1] = U* + tau V'          (eqs 25, 27)
+"""
+from __future__ import annotations
+
+import time as _time
+
+import numpy as np
+
+from ..errors import SimulationError
+from ..simulation import ParticleSimulation
+from . import operators as op
+from .ppe import anchor_floating_clusters, assemble_ppe, solve_spd
+
+
+class MPSSimulation(ParticleSimulation):
+    def __init__(self, case):
+        s = case.solver
+        l0 = case.particles.spacing
+        self.re_n = s.re_number_density * l0
+        self.re_g = s.re_gradient * l0
+        self.re_l = s.re_laplacian * l0
+        super().__init__(case, cutoff=max(self.re_n, self.re_g, self.re_l))
+        d = self.dim
+        self.n0, _ = op.lattice_constants(d, self.re_n, l0)
+        self.n0_g, _ = op.lattice_constants(d, self.re_g, l0)
+        self.n0_l, self.lam = op.lattice_constants(d, self.re_l, l0)
+        self.lap_coef = 2.0 * d / (self.lam * self.n0_l)  # eq 18
+        self.grad_coef = d / self.n0_g  # eq 19
+        self.beta = s.surface_threshold
+        self.number_density = op.number_density(self.pos, self.nlist.ptr, self.nlist.idx, self.re_n, self.period)
+        self.free_surface = np.zeros(self.n, bool)
+        self.pressure_temporal = np.zeros(self.n)
+        self.stats = {"ppe_iterations": [], "negative_clamped": 0, "collisions": 0, "floating_clusters": 0}
+        self.timers = {"neighbors": 0.0, "operators": 0.0, "ppe_assembly": 0.0, "ppe_solve": 0.0}
+        self._carries_pressure = self.fluid | self.wall
+
+    # ------------------------------------------------------------------ pieces of the step
+    def _neighbors(self, pos):
+        t = _time.perf_counter()
+        self.nlist.update(pos)
+        self.timers["neighbors"] += _time.perf_counter() - t
+        return self.nlist.ptr, self.nlist.idx
+
+    def predict(self, dt):
+        """Temporary velocity and position, eqs 23-24 (viscosity + gravity, explicit)."""
+        ptr, idx = self._neighbors(self.pos)
+        t = _time.perf_counter()
+        vel = self.vel.copy()
+        pos = self.pos.copy()
+        f = self.fluid
+        acc = np.broadcast_to(self.gravity, vel.shape).copy()
+        if self.nu > 0:
+            acc += self.nu * op.laplacian(self.pos, self.vel, ptr, idx, self.re_l, self.lap_coef,
+                                          self._carries_pressure, f, self.period)
+        vel[f] += dt * acc[f]
+        pos[f] += dt * vel[f]
+        self.timers["operators"] += _time.perf_counter() - t
+        return pos, vel
+
+    def pressure_equation(self, pos, dt, n_star, x0):
+        """Assemble and solve eq 41 at the positions ``pos``; returns P (all particles)."""
+        s = self.case.solver
+        t = _time.perf_counter()
+        surface = (n_star < self.beta * self.n0) & self._carries_pressure
+        unknown_mask = self._carries_pressure & ~surface
+        unknown = np.full(self.n, -1, np.int64)
+        m = int(unknown_mask.sum())
+        unknown[unknown_mask] = np.arange(m)
+        ptr, idx = self.nlist.ptr, self.nlist.idx
+        coef = dt * dt * self.lap_coef
+        A, diag_pos, anchored = assemble_ppe(pos, ptr, idx, self.re_l, unknown, surface, self.period,
+                                             coef, s.compressibility * self.rho0, m)
+        self.stats["floating_clusters"] += anchor_floating_clusters(
+            A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
+        b = self.source(n_star)[unknown_mask]
+        self.timers["ppe_assembly"] += _time.perf_counter() - t
+        t = _time.perf_counter()
+        x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner)
+        self.timers["ppe_solve"] += _time.perf_counter() - t
+        if not res <= s.tolerance * 10:  # also catches NaN
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: pressure solve did not converge "
+                f"(relative residual {res:.3g} after {it} iterations, tolerance {s.tolerance:g}); "
+                "hint: reduce time.courant or raise solver.max_iterations")
+        self.stats["ppe_iterations"].append(it)
+        p = np.zeros(self.n)
+        p[unknown_mask] = x
+        if s.clamp_negative_pressure:
+            neg = p < 0
+            self.stats["negative_clamped"] += int(neg.sum())
+            p[neg] = 0.0
+        return p, surface
+
+    def source(self, n_star):
+        """Right side of eq 41 times -tau^2: rho0 - Rho* with Rho* = rho0 n*/n0, relaxed by gamma."""
+        return self.case.solver.relaxation * self.rho0 * (n_star - self.n0) / self.n0
+
+    def correction(self, pos, p, dt):
+        """Velocity modifier V' = -(tau/rho0) <grad P>_{U*} (eqs 26, 31, gradient model eq 19)."""
+        t = _time.perf_counter()
+        ptr, idx = self.nlist.ptr, self.nlist.idx
+        g = op.gradient(pos, p, ptr, idx, self.re_g, self.grad_coef, self._carries_pressure, self.fluid,
+                        self.period, True)
+        self.timers["operators"] += _time.perf_counter() - t
+        return -(dt / self.rho0) * g
+
+    # ------------------------------------------------------------------ the step
+    def step(self, dt):
+        s = self.case.solver
+        pos, vel = self.predict(dt)
+        ptr, idx = self._neighbors(pos)
+        t = _time.perf_counter()
+        if s.collision_distance > 0:
+            self.stats["collisions"] += int(op.collide(pos, vel, ptr, idx, s.collision_distance * self.l0,
+                                                       s.restitution, self.fluid, self._carries_pressure | self.dummy,
+                                                       dt, self.period))
+            ptr, idx = self._neighbors(pos)
+        n_star = op.number_density(pos, ptr, idx, self.re_n, self.period)
+        self.timers["operators"] += _time.perf_counter() - t
+        p, surface = self.pressure_equation(pos, dt, n_star, self.pressure)
+        dv = self.correction(pos, p, dt)
+        f = self.fluid
+        vel[f] += dv[f]  # eq 25
+        pos[f] += dt * dv[f]  # eqs 25, 27
+        self.pos, self.vel = pos, vel
+        self.pressure = p
+        self.pressure_temporal = p
+        self.number_density = n_star
+        self.free_surface = surface
+        self.time += dt
+        self.step_count += 1
+        self.note_courant(dt)
+        return {"ppe_iterations": self.stats["ppe_iterations"][-1]}
+
+    # ------------------------------------------------------------------ output
+    def extra_fields(self):
+        return {
+            "number_density": self.number_density,
+            "free_surface": self.free_surface.astype(np.int8),
+            "pressure_temporal": self.pressure_temporal,
+        }
+
+    def summary(self):
+        it = self.stats["ppe_iterations"] or [0]
+        out = super().summary()
+        out.update({
+            "ppe_iterations_mean": float(np.mean(it)),
+            "ppe_iterations_max": int(np.max(it)),
+            "negative_pressure_clamped": self.stats["negative_clamped"],
+            "collisions": self.stats["collisions"],
+            "floating_clusters_anchored": self.stats["floating_clusters"],
+            "n0": self.n0, "n0_laplacian": self.n0_l, "lambda": self.lam,
+            "time_split_s": dict(self.timers),
+        })
+        return out
+
+
+def op_weight_l0(re, l0):
+    """w(l0): the weight of one neighbour at the lattice spacing (used to anchor floating clusters)."""
+    return re / l0 - 1.0

@@ -1,0 +1,142 @@
+"""What every particle method shares: the model built from a case, the state, probes, frames.
+
+A method is a subclass of :class:`ParticleSimulation` that implements ``step(dt)``
+(its integrator, mapping one state to the next), ``stable_dt()`` and optionally
+``extra_fields()``. Geometry, neighbour search, probes, checks and output are here.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import SimulationError
+from .geometry import DUMMY, FLUID, WALL, build_particles, domain_bounds
+from .mps.operators import weighted_average
+from .neighbors import NeighborList
+
+
+class ParticleSimulation:
+    output_name = "particles"
+
+    def __init__(self, case, cutoff: float, period=None):
+        self.case = case
+        self.dim = case.dim
+        ps = build_particles(case)
+        self.l0 = ps.spacing
+        # static model
+        self.kind = ps.kind
+        self.fluid = ps.kind == FLUID
+        self.wall = ps.kind == WALL
+        self.dummy = ps.kind == DUMMY
+        self.ids = np.arange(len(ps.kind), dtype=np.int64)
+        self.lo, self.hi = domain_bounds(case)
+        self.period = np.zeros(self.dim) if period is None else np.asarray(period, float)
+        self.gravity = np.asarray(case.physics.gravity, float)
+        self.rho0 = case.fluid.density
+        self.nu = case.fluid.viscosity
+        # time-varying state
+        self.pos = ps.pos
+        self.vel = np.zeros_like(ps.pos)
+        self.pressure = np.zeros(len(ps.kind))
+        self.time = 0.0
+        self.step_count = 0
+        self.n_fluid0 = int(self.fluid.sum())
+        self.nlist = NeighborList(self.lo, self.hi, cutoff, case.solver.neighbor_skin * self.l0, self.period)
+        self.nlist.build(self.pos)
+        self.max_courant = 0.0
+        self._probe_setup()
+
+    # ------------------------------------------------------------------ counts
+    @property
+    def n(self) -> int:
+        return self.pos.shape[0]
+
+    def counts(self) -> dict:
+        return {"fluid": int(self.fluid.sum()), "wall": int(self.wall.sum()), "dummy": int(self.dummy.sum())}
+
+    # ------------------------------------------------------------------ time step
+    def courant_dt(self) -> float:
+        """dt = min(dt_max, C l0 / v_max), v_max over fluid particles (Courant condition)."""
+        t = self.case.time
+        v = np.sqrt((self.vel[self.fluid] ** 2).sum(axis=1)).max() if self.n_fluid0 else 0.0
+        dt = t.dt_max if v == 0 else min(t.dt_max, t.courant * self.l0 / v)
+        return dt
+
+    def stable_dt(self) -> float:
+        return self.courant_dt()
+
+    def note_courant(self, dt: float) -> None:
+        v = np.sqrt((self.vel[self.fluid] ** 2).sum(axis=1)).max() if self.n_fluid0 else 0.0
+        self.max_courant = max(self.max_courant, v * dt / self.l0)
+
+    # ------------------------------------------------------------------ probes
+    def _probe_setup(self) -> None:
+        self.probes = list(self.case.probe)
+        self._pressure_pts = np.array([p.at for p in self.probes if p.kind == "pressure"], float).reshape(-1, self.dim)
+        self.probe_re = self.case.solver.re_gradient * self.l0
+
+    def probe_values(self) -> dict[str, float]:
+        out: dict[str, float] = {}
+        pv = iter(())
+        if len(self._pressure_pts):
+            src = self.fluid | self.wall
+            pv = iter(weighted_average(self._pressure_pts, self.pos, self.pressure, self.probe_re, src, self.period))
+        fp = self.pos[self.fluid]
+        half = 0.5 * self.l0
+        for p in self.probes:
+            if p.kind == "pressure":
+                out[p.name] = float(next(pv))
+            elif p.kind == "height":
+                h = np.asarray(p.at, float)
+                near = np.all(np.abs(fp[:, :-1] - h) <= self.l0, axis=1) if self.dim == 2 else (
+                    np.sqrt(((fp[:, :-1] - h) ** 2).sum(axis=1)) <= self.l0)
+                out[p.name] = float(fp[near, -1].max() + half) if near.any() else float(self.case.tank.min[-1])
+            elif p.kind == "front":
+                ax = 0 if p.axis is None else p.axis
+                out[p.name] = float(fp[:, ax].max() + half)
+        return out
+
+    # ------------------------------------------------------------------ checks
+    def check(self) -> None:
+        """Stop with a clear message on NaN/Inf, a particle out of the domain, or lost fluid."""
+        bad = ~np.isfinite(self.pos).all(axis=1) | ~np.isfinite(self.vel).all(axis=1) | ~np.isfinite(self.pressure)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: non-finite value at particle {self.ids[i]} "
+                f"(position {self.pos[i].tolist()}); hint: reduce time.courant or time.dt_max")
+        out = np.zeros(self.n, bool)
+        for a in range(self.dim):
+            if self.period[a] == 0:
+                out |= (self.pos[:, a] < self.lo[a]) | (self.pos[:, a] > self.hi[a])
+        if out.any():
+            i = int(np.flatnonzero(out)[0])
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: particle {self.ids[i]} left the domain "
+                f"at {self.pos[i].tolist()} (domain {self.lo.tolist()}..{self.hi.tolist()}); hint: reduce time.courant")
+        if int(self.fluid.sum()) != self.n_fluid0:
+            raise SimulationError(f"step {self.step_count}: fluid particle count changed")
+
+    # ------------------------------------------------------------------ output
+    def extra_fields(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def frame(self) -> dict:
+        data = {
+            "velocity": self.vel,
+            "pressure": self.pressure,
+            "kind": self.kind.astype(np.int32),
+            "id": self.ids.astype(np.int64),
+        }
+        data.update(self.extra_fields())
+        return {"points": self.pos, "point_data": data}
+
+    def movie_frame(self):
+        """Fluid and wall particles in the vertical plane (x, vertical) and their pressure."""
+        show = ~self.dummy
+        pts = self.pos[show]
+        if self.dim == 3:
+            pts = pts[:, [0, 2]]
+        return pts.copy(), self.pressure[show].copy(), self.kind[show].copy()
+
+    def summary(self) -> dict:
+        return {"max_courant": self.max_courant, "neighbor_builds": self.nlist.builds}
