@@ -93,7 +93,7 @@ def _sym2_psd(a, b, c):
 
 
 @njit(cache=True)
-def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo):
+def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo, F, B, CB):
     """St Venant-Kirchhoff membrane triangle (stretch + shear).
 
     xs (3,3) vertex positions, g (3,2) rest shape gradients, mu/lam plane-stress
@@ -102,8 +102,9 @@ def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo):
     Hmat = A B^T C B (9,9) and the geometric part Hgeo = A (g_i.S g_j) I (9,9)
     (dK/du = Hmat + Hgeo, seed eqs 3, 6). ``project`` replaces the second
     Piola-Kirchhoff stress S by its PSD part in Hgeo (definite linearisation for
-    compressed cloth). Returns the energy W."""
-    F = np.zeros((3, 2))
+    compressed cloth). ``F`` (3,2), ``B`` and ``CB`` (3,3,3) are scratch arrays.
+    Returns the energy W."""
+    F[:, :] = 0.0
     for i in range(3):
         for a in range(3):
             F[a, 0] += xs[i, a] * g[i, 0]
@@ -117,8 +118,6 @@ def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo):
     S01 = 2.0 * mu * E01
     W = area * (mu * (E00 * E00 + E11 * E11 + 2.0 * E01 * E01) + 0.5 * lam * tr * tr)
     # strain Jacobian B_i (Voigt rows E00, E11, 2E01) and C*B_i
-    B = np.empty((3, 3, 3))
-    CB = np.empty((3, 3, 3))
     c0 = lam + 2.0 * mu
     for i in range(3):
         for a in range(3):
@@ -154,11 +153,6 @@ def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo):
 
 # ---------------------------------------------------------------- bending
 @njit(cache=True, inline="always")
-def _cross(a, b):
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-@njit(cache=True, inline="always")
 def _skew_into(H, r0, c0, w, s):
     """H[r0:r0+3, c0:c0+3] += s [w]_x (the matrix with [w]_x p = w x p)."""
     H[r0 + 0, c0 + 1] += -s * w[2]
@@ -170,42 +164,53 @@ def _skew_into(H, r0, c0, w, s):
 
 
 @njit(cache=True)
-def dihedral_angle(x0, x1, x2, x3, want_hess, grad, hess):
+def dihedral_angle(x0, x1, x2, x3, want_hess, grad, hess, work):
     """Signed dihedral angle of the hinge (x0,x1 | x2 | x3) with its gradient (12,)
-    and, if ``want_hess``, its Hessian (12,12).
+    and, if ``want_hess``, its Hessian (12,12). ``work`` is a (4,9,9) scratch array.
 
     With e = x1-x0, a = x2-x0, b = x3-x0 the normals n1 = e x a, n2 = b x e give
     n1.n2 = z = (e.a)(e.b) - (e.e)(a.b) and (n1 x n2).e/|e| = y = -|e| det(e,a,b),
     theta = atan2(y, z). The derivatives of the polynomials y, z in (e,a,b) are
     exact, then mapped to the four vertices (x0 gets minus the sum)."""
-    e = x1 - x0
-    a = x2 - x0
-    b = x3 - x0
-    ea = e @ a
-    eb = e @ b
-    ee = e @ e
-    ab = a @ b
+    e = work[3, 0, 0:3]
+    a = work[3, 0, 3:6]
+    b = work[3, 0, 6:9]
+    for k in range(3):
+        e[k] = x1[k] - x0[k]
+        a[k] = x2[k] - x0[k]
+        b[k] = x3[k] - x0[k]
+    ea = e[0] * a[0] + e[1] * a[1] + e[2] * a[2]
+    eb = e[0] * b[0] + e[1] * b[1] + e[2] * b[2]
+    ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+    ab = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
     z = ea * eb - ee * ab
-    axb = _cross(a, b)
-    bxe = _cross(b, e)
-    exa = _cross(e, a)
-    d = e @ axb
+    gd = work[3, 1]  # (a x b, b x e, e x a)
+    gd[0] = a[1] * b[2] - a[2] * b[1]
+    gd[1] = a[2] * b[0] - a[0] * b[2]
+    gd[2] = a[0] * b[1] - a[1] * b[0]
+    gd[3] = b[1] * e[2] - b[2] * e[1]
+    gd[4] = b[2] * e[0] - b[0] * e[2]
+    gd[5] = b[0] * e[1] - b[1] * e[0]
+    gd[6] = e[1] * a[2] - e[2] * a[1]
+    gd[7] = e[2] * a[0] - e[0] * a[2]
+    gd[8] = e[0] * a[1] - e[1] * a[0]
+    d = e[0] * gd[0] + e[1] * gd[1] + e[2] * gd[2]
     r = math.sqrt(ee)
     y = -r * d
     theta = math.atan2(y, z)
     rho = y * y + z * z
-    gz = np.empty(9)
-    gy = np.empty(9)
+    gz = work[3, 2]
+    gy = work[3, 3]
+    gq = work[3, 4]
     for k in range(3):
         gz[k] = a[k] * eb + b[k] * ea - 2.0 * e[k] * ab
         gz[3 + k] = e[k] * eb - b[k] * ee
         gz[6 + k] = e[k] * ea - a[k] * ee
-        gr = e[k] / r
-        gy[k] = -(d * gr + r * axb[k])
-        gy[3 + k] = -r * bxe[k]
-        gy[6 + k] = -r * exa[k]
-    gq = (z * gy - y * gz) / rho
-    # map to vertices
+        gy[k] = -(d * e[k] / r + r * gd[k])
+        gy[3 + k] = -r * gd[3 + k]
+        gy[6 + k] = -r * gd[6 + k]
+    for k in range(9):
+        gq[k] = (z * gy[k] - y * gz[k]) / rho
     for k in range(3):
         grad[k] = -(gq[k] + gq[3 + k] + gq[6 + k])
         grad[3 + k] = gq[k]
@@ -213,8 +218,11 @@ def dihedral_angle(x0, x1, x2, x3, want_hess, grad, hess):
         grad[9 + k] = gq[6 + k]
     if not want_hess:
         return theta
-    Hz = np.zeros((9, 9))
-    Hd = np.zeros((9, 9))
+    Hz = work[0]
+    Hd = work[1]
+    Hq = work[2]
+    Hz[:, :] = 0.0
+    Hd[:, :] = 0.0
     for i in range(3):
         for j in range(3):
             dij = 1.0 if i == j else 0.0
@@ -235,12 +243,6 @@ def dihedral_angle(x0, x1, x2, x3, want_hess, grad, hess):
     _skew_into(Hd, 3, 6, e, -1.0)
     _skew_into(Hd, 6, 3, e, 1.0)
     # y = -r d : Hy = -(d Hr + gr gd^T + gd gr^T + r Hd)
-    gd = np.empty(9)
-    for k in range(3):
-        gd[k] = axb[k]
-        gd[3 + k] = bxe[k]
-        gd[6 + k] = exa[k]
-    Hq = np.empty((9, 9))
     for i in range(9):
         for j in range(9):
             hy = -r * Hd[i, j]
@@ -282,14 +284,14 @@ def dihedral_angle(x0, x1, x2, x3, want_hess, grad, hess):
 
 
 @njit(cache=True)
-def hinge_element(xs, k, theta0, project, grad, hess, gtheta):
+def hinge_element(xs, k, theta0, project, grad, hess, gtheta, Htheta, work):
     """Discrete-shell bending hinge: W = k (theta - theta0)^2.
 
     Writes dW/dx (12,) into ``grad``, the Fréchet derivative
     2k (g g^T + (theta-theta0) d2theta) into ``hess`` (or the Gauss-Newton part
-    2k g g^T if ``project``), and grad(theta) into ``gtheta``. Returns W."""
-    Htheta = np.zeros((12, 12))
-    theta = dihedral_angle(xs[0], xs[1], xs[2], xs[3], not project, gtheta, Htheta)
+    2k g g^T if ``project``), and grad(theta) into ``gtheta`` (``Htheta`` is
+    a (12,12) and ``work`` a (4,9,9) scratch array). Returns W."""
+    theta = dihedral_angle(xs[0], xs[1], xs[2], xs[3], not project, gtheta, Htheta, work)
     dth = theta - theta0
     if dth > math.pi:
         dth -= 2.0 * math.pi
@@ -311,6 +313,7 @@ def rest_dihedral_angles(X, hinges):
     out = np.empty(hinges.shape[0])
     g = np.empty(12)
     h = np.empty((12, 12))
+    w = np.empty((4, 9, 9))
     for e in range(hinges.shape[0]):
-        out[e] = dihedral_angle(X[hinges[e, 0]], X[hinges[e, 1]], X[hinges[e, 2]], X[hinges[e, 3]], False, g, h)
+        out[e] = dihedral_angle(X[hinges[e, 0]], X[hinges[e, 1]], X[hinges[e, 2]], X[hinges[e, 3]], False, g, h, w)
     return out

@@ -188,3 +188,77 @@ def boundary_vertices(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
     mask[b // n_vertices] = True
     mask[b % n_vertices] = True
     return mask
+
+
+def _layers(values: np.ndarray, k: int, largest: bool) -> np.ndarray:
+    scale = max(float(np.ptp(values)), 1e-300)
+    q = np.round(values / scale * 1e9)
+    u = np.unique(q)
+    pick = u[-k:] if largest else u[:k]
+    return np.isin(q, pick)
+
+
+def select(mesh: ShellMesh, spec: str) -> np.ndarray:
+    """Vertex mask from a selection string (parameter coordinates uv of the rest mesh).
+
+    ``none`` | ``all`` | ``boundary`` | ``edge:left|right|bottom|top[:k]`` (k outermost
+    vertex lines) | ``corners:left|right|bottom|top`` (the two ends of that edge) |
+    ``corner:top-left`` (etc.) | ``vertex:i,j,...``; several joined with ``+``."""
+    n = mesh.n_vertices
+    mask = np.zeros(n, bool)
+    spec = (spec or "none").strip()
+    for part in spec.split("+"):
+        part = part.strip()
+        if part in ("", "none"):
+            continue
+        if part == "all":
+            mask[:] = True
+            continue
+        if part == "boundary":
+            mask |= boundary_vertices(mesh.triangles, n)
+            continue
+        kind, _, arg = part.partition(":")
+        sides = {"left": (0, False), "right": (0, True), "bottom": (1, False), "top": (1, True)}
+        if kind == "edge":
+            name, _, k = arg.partition(":")
+            if name not in sides:
+                raise ValueError(f"unknown edge {name!r} in selection {spec!r}")
+            ax, big = sides[name]
+            mask |= _layers(mesh.uv[:, ax], int(k) if k else 1, big)
+        elif kind == "corners":
+            if arg not in sides:
+                raise ValueError(f"unknown edge {arg!r} in selection {spec!r}")
+            ax, big = sides[arg]
+            on = _layers(mesh.uv[:, ax], 1, big)
+            other = mesh.uv[:, 1 - ax]
+            idx = np.nonzero(on)[0]
+            mask[idx[np.argmin(other[idx])]] = True
+            mask[idx[np.argmax(other[idx])]] = True
+        elif kind == "corner":
+            a, _, b = arg.partition("-")
+            if a not in sides or b not in sides:
+                raise ValueError(f"unknown corner {arg!r} in selection {spec!r}")
+            m = _layers(mesh.uv[:, sides[a][0]], 1, sides[a][1]) & _layers(mesh.uv[:, sides[b][0]], 1, sides[b][1])
+            if not m.any():  # non-rectangular outline: nearest to the bounding-box corner
+                target = np.array([0.0, 0.0])
+                for s in (a, b):
+                    ax, big = sides[s]
+                    target[ax] = mesh.uv[:, ax].max() if big else mesh.uv[:, ax].min()
+                m = np.zeros(n, bool)
+                m[np.argmin(np.linalg.norm(mesh.uv - target, axis=1))] = True
+            mask |= m
+        elif kind == "vertex":
+            mask[np.array([int(s) for s in arg.split(",") if s.strip()], int)] = True
+        else:
+            raise ValueError(f"unknown selection {part!r}")
+    return mask
+
+
+def select_boxes(X: np.ndarray, boxes) -> np.ndarray:
+    """Vertices whose rest position lies in any of the boxes (objects with .min/.max)."""
+    mask = np.zeros(len(X), bool)
+    for b in boxes:
+        lo = np.asarray(b.min, float)
+        hi = np.asarray(b.max, float)
+        mask |= np.all((X >= lo) & (X <= hi), axis=1)
+    return mask

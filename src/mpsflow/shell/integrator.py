@@ -1,0 +1,329 @@
+"""Time stepping: the linearised backward-Euler resolvent step (seed eqs 2-9)
+and an explicit symplectic Euler step for comparison.
+
+Seed eq 7 (with the mass matrix M of the lumped discretisation),
+
+    [ I         -tau I           ] [du]         [ v[n]                   ]
+    [ tau dK/du  M + tau dL/dv   ] [dv] = tau   [ f[n+1] - K[n] - L[n]   ]
+
+has first row du = tau (v[n] + dv); substituting it in the second row leaves one
+sparse symmetric system in dv,
+
+    (M + tau dL/dv + tau^2 dK/du) dv = tau (f[n+1] - K[n] - L[n] - tau dK/du v[n]),
+
+solved by a preconditioned conjugate gradient with Baraff-Witkin constraint
+filtering (pinned / prescribed vertices: all three components of dv fixed;
+contact vertices: the normal component fixed) or by a sparse LU factorisation
+of the same system with the constraints eliminated. Then u[n+1] = u[n] + du,
+v[n+1] = v[n] + dv (seed eqs 8-9).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numba import njit
+
+FREE, FIXED, NORMAL = 0, 1, 2
+
+
+@dataclass
+class Constraints:
+    """Per-vertex velocity constraints for one step: ``kind`` FREE/FIXED/NORMAL,
+    ``normal`` (N,3) unit normals of NORMAL vertices, ``z`` (N,3) the prescribed
+    part of dv (full vector for FIXED, along the normal for NORMAL)."""
+
+    kind: np.ndarray
+    normal: np.ndarray
+    z: np.ndarray
+
+    @classmethod
+    def free(cls, n: int) -> "Constraints":
+        return cls(np.zeros(n, np.int8), np.zeros((n, 3)), np.zeros((n, 3)))
+
+
+# ----------------------------------------------------------- pure formulas
+def resolvent_rhs(tau: float, f_ext: np.ndarray, K: np.ndarray, L: np.ndarray, Kv: np.ndarray) -> np.ndarray:
+    """Right-hand side of the dv system: tau (f[n+1] - K[n] - L[n] - tau dK/du v[n])
+    (seed eq 7, second row after eliminating du with the first row)."""
+    return tau * (f_ext - K - L - tau * Kv)
+
+
+def displacement_increment(tau: float, v: np.ndarray, dv: np.ndarray) -> np.ndarray:
+    """du = tau (v[n] + dv) (seed eq 7, first row)."""
+    return tau * (v + dv)
+
+
+def advance(u: np.ndarray, v: np.ndarray, du: np.ndarray, dv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """u[n+1] = u[n] + du, v[n+1] = v[n] + dv (seed eqs 8-9)."""
+    return u + du, v + dv
+
+
+def symplectic_euler_velocity(tau: float, v: np.ndarray, mass: np.ndarray, f_ext, K, L) -> np.ndarray:
+    """Explicit (symplectic) Euler: v[n+1] = v[n] + tau M^-1 (f[n] - K(u[n]) - L(v[n]))."""
+    return v + tau * (f_ext - K - L) / mass[:, None]
+
+
+def mode_energy_ratio(omega: float, tau: float) -> float:
+    """Energy ratio per backward-Euler step of an undamped linear mode, 1/(1 + omega^2 tau^2)."""
+    return 1.0 / (1.0 + (omega * tau) ** 2)
+
+
+# ----------------------------------------------------------- numba kernels
+@njit(cache=True)
+def _filter(kind, normal, r):
+    """Baraff-Witkin filter S r (in place): FIXED -> 0, NORMAL -> (I - n n^T) r."""
+    for i in range(kind.shape[0]):
+        k = kind[i]
+        if k == 1:
+            r[3 * i] = 0.0
+            r[3 * i + 1] = 0.0
+            r[3 * i + 2] = 0.0
+        elif k == 2:
+            d = r[3 * i] * normal[i, 0] + r[3 * i + 1] * normal[i, 1] + r[3 * i + 2] * normal[i, 2]
+            r[3 * i] -= d * normal[i, 0]
+            r[3 * i + 1] -= d * normal[i, 1]
+            r[3 * i + 2] -= d * normal[i, 2]
+
+
+@njit(cache=True)
+def _matvec(indptr, indices, data, x, out):
+    for i in range(out.shape[0]):
+        s = 0.0
+        for p in range(indptr[i], indptr[i + 1]):
+            s += data[p] * x[indices[p]]
+        out[i] = s
+
+
+@njit(cache=True)
+def _bmatvec(vptr, vcols, data, x, out):
+    """out = A x using the 3x3 vertex-block layout of the pattern (one index load per block)."""
+    for a in range(vptr.shape[0] - 1):
+        base = 9 * vptr[a]
+        rl = 3 * (vptr[a + 1] - vptr[a])
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for k in range(vptr[a + 1] - vptr[a]):
+            b = vcols[vptr[a] + k]
+            x0 = x[3 * b]
+            x1 = x[3 * b + 1]
+            x2 = x[3 * b + 2]
+            p = base + 3 * k
+            s0 += data[p] * x0 + data[p + 1] * x1 + data[p + 2] * x2
+            p += rl
+            s1 += data[p] * x0 + data[p + 1] * x1 + data[p + 2] * x2
+            p += rl
+            s2 += data[p] * x0 + data[p + 1] * x1 + data[p + 2] * x2
+        out[3 * a] = s0
+        out[3 * a + 1] = s1
+        out[3 * a + 2] = s2
+
+
+@njit(cache=True)
+def _block_jacobi(data, diag_base, rowlen):
+    """Inverses of the 3x3 diagonal blocks (block-Jacobi preconditioner)."""
+    n = diag_base.shape[0]
+    P = np.empty((n, 3, 3))
+    B = np.empty((3, 3))
+    for i in range(n):
+        for r in range(3):
+            for c in range(3):
+                B[r, c] = data[diag_base[i] + r * rowlen[i] + c]
+        a, b, c_, d, e, f, g, h, k = B[0, 0], B[0, 1], B[0, 2], B[1, 0], B[1, 1], B[1, 2], B[2, 0], B[2, 1], B[2, 2]
+        det = a * (e * k - f * h) - b * (d * k - f * g) + c_ * (d * h - e * g)
+        if det <= 0.0 or not np.isfinite(det):
+            for r in range(3):
+                for c in range(3):
+                    P[i, r, c] = 0.0
+                P[i, r, r] = 1.0 / B[r, r] if B[r, r] > 0 else 1.0
+            continue
+        inv = 1.0 / det
+        P[i, 0, 0] = (e * k - f * h) * inv
+        P[i, 0, 1] = (c_ * h - b * k) * inv
+        P[i, 0, 2] = (b * f - c_ * e) * inv
+        P[i, 1, 0] = (f * g - d * k) * inv
+        P[i, 1, 1] = (a * k - c_ * g) * inv
+        P[i, 1, 2] = (c_ * d - a * f) * inv
+        P[i, 2, 0] = (d * h - e * g) * inv
+        P[i, 2, 1] = (b * g - a * h) * inv
+        P[i, 2, 2] = (a * e - b * d) * inv
+    return P
+
+
+@njit(cache=True)
+def _precond(P, r, out):
+    for i in range(P.shape[0]):
+        for a in range(3):
+            out[3 * i + a] = P[i, a, 0] * r[3 * i] + P[i, a, 1] * r[3 * i + 1] + P[i, a, 2] * r[3 * i + 2]
+
+
+@njit(cache=True)
+def pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, maxit, x0):
+    """Modified PCG of Baraff & Witkin (1998, sec. 5.3): solves A x = b on the
+    free subspace with x = z on the constrained one, block-Jacobi preconditioner,
+    started from the filtered guess z + S x0 (warm start). Converged when the
+    preconditioned residual norm is below tol times that of S b.
+    Returns (x, iterations, relative residual)."""
+    n = b.shape[0]
+    P = _block_jacobi(data, diag_base, rowlen)
+    g = x0.copy()
+    _filter(kind, normal, g)
+    x = z + g
+    q = np.empty(n)
+    s = np.empty(n)
+    r = np.empty(n)
+    c = np.empty(n)
+    _bmatvec(vptr, vcols, data, x, q)
+    for i in range(n):
+        r[i] = b[i] - q[i]
+    _filter(kind, normal, r)
+    fb = b.copy()
+    _filter(kind, normal, fb)
+    _precond(P, fb, s)
+    delta0 = 0.0
+    for i in range(n):
+        delta0 += fb[i] * s[i]
+    _precond(P, r, c)
+    _filter(kind, normal, c)
+    delta = 0.0
+    for i in range(n):
+        delta += r[i] * c[i]
+    it = 0
+    if delta0 <= 0.0:
+        return x, 0, 0.0
+    tol2 = tol * tol * delta0
+    while delta > tol2 and it < maxit:
+        _bmatvec(vptr, vcols, data, c, q)
+        _filter(kind, normal, q)
+        cq = 0.0
+        for i in range(n):
+            cq += c[i] * q[i]
+        if cq <= 0.0:
+            break
+        alpha = delta / cq
+        for i in range(n):
+            x[i] += alpha * c[i]
+            r[i] -= alpha * q[i]
+        _precond(P, r, s)
+        dnew = 0.0
+        for i in range(n):
+            dnew += r[i] * s[i]
+        beta = dnew / delta
+        for i in range(n):
+            c[i] = s[i] + beta * c[i]
+        _filter(kind, normal, c)
+        delta = dnew
+        it += 1
+    return x, it, np.sqrt(max(delta, 0.0) / delta0)
+
+
+# --------------------------------------------------------------- solvers
+def filter_matrix(cons: Constraints) -> sp.csr_matrix:
+    """Block-diagonal projector S (I for free, 0 for fixed, I - n n^T for contact)."""
+    n = len(cons.kind)
+    blocks = np.zeros((n, 3, 3))
+    blocks[cons.kind == FREE] = np.eye(3)
+    m = cons.kind == NORMAL
+    nn = cons.normal[m]
+    blocks[m] = np.eye(3) - nn[:, :, None] * nn[:, None, :]
+    return sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(3 * n, 3 * n)).tocsr()
+
+
+def solve_direct(A: sp.csr_matrix, b: np.ndarray, cons: Constraints) -> np.ndarray:
+    """Sparse LU of the constrained system: dv = z + S y with
+    (S A S + (I - S)) y = S (b - A z). Pure pin/prescribed constraints are
+    eliminated by indexing instead (smaller system)."""
+    z = cons.z.ravel()
+    if not np.any(cons.kind == NORMAL):
+        free = np.repeat(cons.kind == FREE, 3)
+        x = z.copy()
+        if not free.any():
+            return x
+        Aff = A[free][:, free].tocsc()
+        rhs = b[free] - A[free] @ z
+        lu = spla.splu(Aff, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+        x[free] = lu.solve(rhs)
+        return x
+    S = filter_matrix(cons)
+    I = sp.identity(A.shape[0], format="csr")
+    A2 = (S @ A @ S + (I - S)).tocsc()
+    rhs = S @ (b - A @ z)
+    lu = spla.splu(A2, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    return z + S @ lu.solve(rhs)
+
+
+@dataclass
+class StepResult:
+    du: np.ndarray
+    dv: np.ndarray
+    iterations: int
+    residual: float
+    t_assemble: float
+    t_solve: float
+    reaction: np.ndarray  # (N,3) constraint impulse A dv - b on constrained vertices
+
+
+def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: float, cons: Constraints,
+                  linear: str = "cg", tol: float = 1e-6, maxit: int = 1000,
+                  extra_damping: np.ndarray | None = None, guess: np.ndarray | None = None) -> StepResult:
+    """One linearised backward-Euler step (seed eqs 2-7) -> (du, dv).
+
+    ``extra_damping`` (N,3,3) optional per-vertex damping blocks (e.g. linearised
+    air drag) added to dL/dv; their force is already part of ``f_ext``. ``guess``
+    (N,3) warm start of the CG iteration (e.g. the previous dv)."""
+    import time
+
+    t0 = time.perf_counter()
+    x = op.X + u
+    ev = op.evaluate(x, v, c_mass=1.0, c_damp=tau, c_stiff=tau * tau, want_matrix=True, copy=False)
+    A = ev.matrix
+    if extra_damping is not None:
+        p = op.pattern
+        _add_vertex_blocks(A.data, p.diag_base, p.rowlen, extra_damping, tau)
+    b = resolvent_rhs(tau, f_ext, ev.K, ev.L, ev.Kv).ravel()
+    t1 = time.perf_counter()
+    z = np.ascontiguousarray(cons.z.ravel())
+    if linear == "cg":
+        p = op.pattern
+        x0 = np.zeros_like(b) if guess is None else np.ascontiguousarray(guess, float).ravel()
+        dv, it, res = pcg_filtered(p.vptr, p.vcols, A.data, b, z, cons.kind, cons.normal,
+                                   p.diag_base, p.rowlen, tol, maxit, x0)
+    elif linear == "direct":
+        dv = solve_direct(A, b, cons)
+        it, res = 0, 0.0
+    else:
+        raise ValueError(f"unknown linear solver {linear!r}")
+    t2 = time.perf_counter()
+    reaction = np.zeros_like(b)
+    if np.any(cons.kind != FREE):
+        reaction = A @ dv - b
+        reaction[np.repeat(cons.kind == FREE, 3)] = 0.0
+    dv = dv.reshape(-1, 3)
+    du = displacement_increment(tau, v, dv)
+    return StepResult(du, dv, int(it), float(res), t1 - t0, t2 - t1, reaction.reshape(-1, 3))
+
+
+@njit(cache=True)
+def _add_vertex_blocks(data, diag_base, rowlen, blocks, scale):
+    for i in range(blocks.shape[0]):
+        for r in range(3):
+            for c in range(3):
+                data[diag_base[i] + r * rowlen[i] + c] += scale * blocks[i, r, c]
+
+
+def explicit_velocity(op, u, v, f_ext, tau, cons: Constraints) -> np.ndarray:
+    """Symplectic Euler velocity update with constraints applied to the new velocity."""
+    ev = op.evaluate(op.X + u, v, want_matrix=False, copy=False)
+    vn = symplectic_euler_velocity(tau, v, op.mass, f_ext, ev.K, ev.L)
+    fixed = cons.kind == FIXED
+    vn[fixed] = v[fixed] + cons.z[fixed]
+    m = cons.kind == NORMAL
+    if m.any():
+        nrm = cons.normal[m]
+        target = np.einsum("ij,ij->i", v[m] + cons.z[m], nrm)
+        vn[m] += (target - np.einsum("ij,ij->i", vn[m], nrm))[:, None] * nrm
+    return vn

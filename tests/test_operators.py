@@ -1,0 +1,78 @@
+"""The MPS models on a regular lattice, away from walls: eq 19 exact for linear fields,
+eq 18 exact for quadratic fields (the lattice is isotropic to second order)."""
+import numpy as np
+import pytest
+
+from mpsflow.mps import operators as op
+from mpsflow.neighbors import NeighborList
+
+
+def lattice(dim, m, l0):
+    g = (np.arange(m) + 0.5) * l0
+    return np.stack(np.meshgrid(*([g] * dim), indexing="ij"), -1).reshape(-1, dim).copy()
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_gradient_of_linear_field_is_exact(dim):
+    l0 = 0.01
+    m = 13 if dim == 2 else 9
+    pos = lattice(dim, m, l0)
+    re = 2.1 * l0
+    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.0)
+    nl.build(pos)
+    n0, _ = op.lattice_constants(dim, re, l0)
+    a = np.array([3.0, -2.0, 0.5][:dim])
+    phi = pos @ a + 7.0
+    inner = np.all(np.abs(pos - pos.mean(0)) < (m / 2 - 3) * l0, axis=1)
+    every = np.ones(len(pos), bool)
+    g = op.gradient(pos, phi, nl.ptr, nl.idx, re, dim / n0, every, inner, np.zeros(dim), False)
+    err = np.abs(g[inner] - a).max() / np.abs(a).max()
+    assert inner.sum() > 5
+    assert err < 1e-10
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_laplacian_of_quadratic_field_is_exact(dim):
+    l0 = 0.02
+    m = 15 if dim == 2 else 11
+    pos = lattice(dim, m, l0)
+    re = 3.1 * l0
+    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.0)
+    nl.build(pos)
+    n0, lam = op.lattice_constants(dim, re, l0)
+    c = np.array([1.5, -0.7, 2.0][:dim])
+    phi = ((pos**2) @ c + pos[:, 0] * 0.3 + 1.0).reshape(-1, 1)
+    exact = 2 * c.sum()
+    inner = np.all(np.abs(pos - pos.mean(0)) < (m / 2 - 4) * l0, axis=1)
+    every = np.ones(len(pos), bool)
+    lap = op.laplacian(pos, phi, nl.ptr, nl.idx, re, 2 * dim / (lam * n0), every, inner, np.zeros(dim))
+    assert inner.sum() > 1
+    assert np.abs(lap[inner, 0] - exact).max() / abs(exact) < 1e-10
+
+
+def test_number_density_of_full_lattice_is_n0():
+    l0 = 0.01
+    pos = lattice(2, 15, l0)
+    re = 2.1 * l0
+    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.3 * l0)
+    nl.build(pos)
+    n = op.number_density(pos, nl.ptr, nl.idx, re, np.zeros(2))
+    n0, _ = op.lattice_constants(2, re, l0)
+    inner = np.all(np.abs(pos - pos.mean(0)) < 4 * l0, axis=1)
+    np.testing.assert_allclose(n[inner], n0, rtol=1e-12)
+    # the reference values for re = 2.1 l0 in 2D: 4 (1.1) + 4 (2.1/sqrt 2 - 1) + 4 (0.05)
+    assert n0 == pytest.approx(4 * 1.1 + 4 * (2.1 / np.sqrt(2) - 1) + 4 * 0.05, rel=1e-12)
+
+
+def test_neighbor_list_matches_brute_force_and_periodic_images():
+    rng = np.random.default_rng(1)
+    pos = rng.random((400, 2))
+    nl = NeighborList([0, 0], [1, 1], 0.1, 0.02, period=[1.0, 0.0])
+    nl.build(pos)
+    d = pos[None, :, :] - pos[:, None, :]
+    d[..., 0] -= np.round(d[..., 0])
+    r = np.sqrt((d**2).sum(-1))
+    for i in range(0, 400, 37):
+        want = set(np.flatnonzero((r[i] < 0.12) & (np.arange(400) != i)))
+        got = set(nl.idx[nl.ptr[i]:nl.ptr[i + 1]].tolist())
+        assert got == want
