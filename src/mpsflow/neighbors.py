@@ -58,13 +58,18 @@ def _bin(cid, ncells):
 
 
 @nb.njit(cache=True, parallel=True)
-def _search(pos, cid, order, start, ncell, periodic, period, r2max, count_only, ptr, idx):
+def _search(pos, cid, order, start, ncell, periodic, period, r2max, count_only, ptr, idx, active, reach):
     n, dim = pos.shape
     stride = np.ones(dim, np.int64)
     for a in range(dim - 2, -1, -1):
         stride[a] = stride[a + 1] * ncell[a + 1]
-    nstencil = 3 ** dim
+    width = 2 * reach + 1
+    nstencil = width ** dim
     for i in nb.prange(n):
+        if not active[i]:
+            if count_only:
+                ptr[i + 1] = 0
+            continue
         # cell coordinates of i
         c = cid[i]
         ci = np.empty(dim, np.int64)
@@ -78,8 +83,8 @@ def _search(pos, cid, order, start, ncell, periodic, period, r2max, count_only, 
             cc = 0
             ok = True
             for a in range(dim - 1, -1, -1):
-                off = t % 3 - 1
-                t //= 3
+                off = t % width - reach
+                t //= width
                 k = ci[a] + off
                 if periodic[a]:
                     k %= ncell[a]
@@ -114,7 +119,10 @@ class NeighborList:
     edge cells, which keeps the search exact), ``cutoff`` (largest kernel radius),
     ``skin``; ``period[a] > 0`` makes axis a periodic with that length (``lo[a]``
     is then the start of the period).
-    With at least 3 cells per periodic axis the 3^dim stencil cells are distinct.
+    Cells are (cutoff + skin)/2 wide and the stencil 5^dim cells, which tests ~40%
+    fewer candidates than 3^dim cells of the full width. With at least 5 cells per
+    periodic axis the stencil cells are distinct. ``build(pos, active)`` makes lists
+    only for the ``active`` particles (others still appear as neighbours).
     """
 
     def __init__(self, lo, hi, cutoff: float, skin: float = 0.0, period=None):
@@ -124,28 +132,35 @@ class NeighborList:
         self.period = np.zeros(dim) if period is None else np.asarray(period, np.float64)
         self.cutoff = float(cutoff)
         self.skin = float(skin)
-        rc = self.cutoff + self.skin
+        self.reach = 2
+        rc = (self.cutoff + self.skin) / self.reach
         span = self.hi - self.lo
         self.ncell = np.maximum((span // rc).astype(np.int64), 1)
-        self.periodic = (self.period > 0) & (self.ncell >= 3)
+        self.periodic = (self.period > 0) & (self.ncell >= 2 * self.reach + 1)
         if np.any((self.period > 0) & ~self.periodic):
-            raise ValueError("periodic axis shorter than 3 cut-off radii")
+            raise ValueError("periodic axis shorter than 2.5 cut-off radii")
         self.inv_cell = self.ncell / span
         self.ptr = np.zeros(1, np.int64)
         self.idx = np.zeros(0, np.int64)
         self._ref = None
         self.builds = 0
 
-    def build(self, pos: np.ndarray) -> None:
+    def build(self, pos: np.ndarray, active: np.ndarray | None = None) -> None:
         n = pos.shape[0]
+        if active is not None:
+            self.active = active
+        elif getattr(self, "active", None) is None or self.active.shape[0] != n:
+            self.active = np.ones(n, np.bool_)
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
         order, start = _bin(cid, int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
         ptr = np.zeros(n + 1, np.int64)
-        _search(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, True, ptr, self.idx)
+        _search(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, True, ptr, self.idx,
+                self.active, self.reach)
         np.cumsum(ptr, out=ptr)
         idx = np.empty(ptr[-1], np.int64)
-        _search(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, False, ptr, idx)
+        _search(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, False, ptr, idx,
+                self.active, self.reach)
         self.ptr, self.idx = ptr, idx
         self._ref = pos.copy()
         self.builds += 1

@@ -20,7 +20,7 @@ from .errors import CaseError
 from .io.atomic import write_text_atomic
 from .io.vtk import PvdWriter, write_vtu
 
-OUR_FILES = ("case.toml", "probes.csv", "summary.json", "animation.mp4", "animation.gif",
+OUR_FILES = ("case.toml", "probes.csv", "summary.json", "animation.mp4", "animation.gif", "snapshot.png",
              "validation_front.png", "validation_hydrostatic.png", "probes.png")
 
 
@@ -48,7 +48,10 @@ def make_simulation(case: Case):
     if m == "shell":
         from .shell.simulation import ShellSimulation
 
-        return ShellSimulation(case)
+        try:
+            return ShellSimulation(case)
+        except ValueError as e:  # a shell setting the schema could not check (e.g. a probe kind)
+            raise CaseError(str(e).splitlines()[0]) from None
     raise CaseError(f"case key 'solver.method' = {m!r}: unknown method")
 
 
@@ -61,7 +64,8 @@ def prepare_output(out: str | os.PathLike, force: bool) -> Path:
         if not force:
             raise CaseError(f"output folder {str(out)!r} is not empty; use --force to overwrite it")
         for p in out.iterdir():
-            if p.is_file() and (p.name in OUR_FILES or p.suffix in (".vtu", ".pvd")):
+            if p.is_file() and (p.name in OUR_FILES or p.suffix in (".vtu", ".pvd")
+                                or (p.name.startswith(".") and ".tmp" in p.name)):
                 p.unlink()
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -209,9 +213,10 @@ def run(case: Case | str, out: str | os.PathLike | None = None, force: bool = Fa
         if pvd is not None:
             files += [f"{name}.pvd"] + [f for _, f in pvd.entries]
         if case.output.animation and movie:
-            from .io.movie import write_animation
+            from .io.movie import write_animation, write_snapshots
 
             files.append(write_animation(movie, outdir, title=case.case.name).name)
+            files.append(write_snapshots(movie, outdir, title=case.case.name).name)
         if case.output.plot:
             from .io.plots import validation_plot
 

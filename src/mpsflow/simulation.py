@@ -12,6 +12,7 @@ from .errors import SimulationError
 from .geometry import DUMMY, FLUID, WALL, build_particles, domain_bounds
 from .mps.operators import weighted_average
 from .neighbors import NeighborList
+from .walls import BoxWalls
 
 
 class ParticleSimulation:
@@ -41,8 +42,9 @@ class ParticleSimulation:
         self.step_count = 0
         self.n_fluid0 = int(self.fluid.sum())
         self.nlist = NeighborList(self.lo, self.hi, cutoff, case.solver.neighbor_skin * self.l0, self.period)
-        self.nlist.build(self.pos)
+        self.nlist.build(self.pos, active=~self.dummy)  # dummy particles need no list of their own
         self.max_courant = 0.0
+        self.walls = BoxWalls(case, self.period)
         self._probe_setup()
 
     # ------------------------------------------------------------------ counts
@@ -115,6 +117,28 @@ class ParticleSimulation:
                 f"at {self.pos[i].tolist()} (domain {self.lo.tolist()}..{self.hi.tolist()}); hint: reduce time.courant")
         if int(self.fluid.sum()) != self.n_fluid0:
             raise SimulationError(f"step {self.step_count}: fluid particle count changed")
+        leak = self.leaked()
+        if leak.size:
+            i = int(leak[0])
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: fluid particle {self.ids[i]} crossed a wall "
+                f"at {self.pos[i].tolist()}; hint: reduce time.courant or time.dt_max")
+
+    def leaked(self) -> np.ndarray:
+        """Fluid particles more than l0/2 beyond a tank wall's inner face or inside an obstacle."""
+        t = self.case.tank
+        tol = 0.5 * self.l0
+        fp = self.pos
+        bad = np.zeros(self.n, bool)
+        for a in range(self.dim):
+            if self.period[a] > 0:
+                continue
+            bad |= fp[:, a] < t.min[a] - tol
+            if not (t.open_top and a == self.dim - 1):
+                bad |= fp[:, a] > t.max[a] + tol
+        for ob in self.case.obstacle:
+            bad |= np.all((fp > np.asarray(ob.min) + tol) & (fp < np.asarray(ob.max) - tol), axis=1)
+        return np.flatnonzero(bad & self.fluid)
 
     # ------------------------------------------------------------------ output
     def extra_fields(self) -> dict[str, np.ndarray]:
@@ -139,4 +163,5 @@ class ParticleSimulation:
         return pts.copy(), self.pressure[show].copy(), self.kind[show].copy()
 
     def summary(self) -> dict:
-        return {"max_courant": self.max_courant, "neighbor_builds": self.nlist.builds}
+        return {"max_courant": self.max_courant, "neighbor_builds": self.nlist.builds,
+                "wall_reflections": self.walls.count}

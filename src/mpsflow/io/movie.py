@@ -23,7 +23,8 @@ def write_animation(frames, out_dir, stem="animation", title="", label="pressure
     vmax = float(np.percentile(vals, 99.5)) if vals.size else 1.0
     vmax = vmax if vmax > 0 else 1.0
     aspect = span[1] / span[0]
-    fig, ax = plt.subplots(figsize=(8, max(2.5, min(8, 8 * aspect)) + 0.6), dpi=100)
+    height = round((max(2.5, min(8, 8 * aspect)) + 0.6) * 50) / 50  # even pixel counts for H.264
+    fig, ax = plt.subplots(figsize=(8, height), dpi=100)
     ax.set_xlim(lo[0] - 0.02 * span[0], hi[0] + 0.02 * span[0])
     ax.set_ylim(lo[1] - 0.02 * span[1], hi[1] + 0.02 * span[1])
     ax.set_aspect("equal")
@@ -52,12 +53,51 @@ def write_animation(frames, out_dir, stem="animation", title="", label="pressure
         path = out_dir / f"{stem}.mp4"
         writer = animation.FFMpegWriter(fps=fps, codec="libx264", extra_args=["-pix_fmt", "yuv420p"])
         with atomic_path(path) as tmp:
-            anim.save(str(tmp) + ".mp4", writer=writer)
-            Path(str(tmp) + ".mp4").replace(tmp)
+            try:
+                anim.save(str(tmp) + ".mp4", writer=writer)
+                Path(str(tmp) + ".mp4").replace(tmp)
+            finally:
+                Path(str(tmp) + ".mp4").unlink(missing_ok=True)
     except Exception:  # no usable ffmpeg: fall back to GIF
         path = out_dir / f"{stem}.gif"
         with atomic_path(path) as tmp:
-            anim.save(str(tmp) + ".gif", writer=animation.PillowWriter(fps=fps))
-            Path(str(tmp) + ".gif").replace(tmp)
+            try:
+                anim.save(str(tmp) + ".gif", writer=animation.PillowWriter(fps=fps))
+                Path(str(tmp) + ".gif").replace(tmp)
+            finally:
+                Path(str(tmp) + ".gif").unlink(missing_ok=True)
+    plt.close(fig)
+    return path
+
+
+def write_snapshots(frames, out_dir, title="", label="pressure [Pa]", panels=4) -> Path:
+    """A still picture: ``panels`` frames side by side (first, evenly spaced, last)."""
+    out_dir = Path(out_dir)
+    picks = sorted({round(k * (len(frames) - 1) / (panels - 1)) for k in range(panels)})
+    allpts = np.concatenate([frames[k][1] for k in picks])
+    lo, hi = allpts.min(axis=0), allpts.max(axis=0)
+    span = np.maximum(hi - lo, 1e-12)
+    vals = np.concatenate([frames[k][2] for k in picks])
+    vmax = float(np.percentile(vals, 99.5)) if vals.size else 1.0
+    vmax = vmax if vmax > 0 else 1.0
+    aspect = span[1] / span[0]
+    fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks), 3.6 * min(1.5, aspect) + 0.8), dpi=110,
+                             squeeze=False)
+    npts = max(len(frames[k][1]) for k in picks)
+    size = max(0.3, min(10.0, 1.0e4 / npts))
+    sc = None
+    for ax, k in zip(axes[0], picks):
+        t, pts, val = frames[k][0], frames[k][1], frames[k][2]
+        sc = ax.scatter(pts[:, 0], pts[:, 1], c=val, s=size, cmap="viridis", vmin=0, vmax=vmax, linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_title(f"t = {t:.3f} s", fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.colorbar(sc, ax=axes[0].tolist(), label=label, shrink=0.8)
+    fig.suptitle(title)
+    path = out_dir / "snapshot.png"
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
     plt.close(fig)
     return path

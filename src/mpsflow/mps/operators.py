@@ -136,8 +136,8 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
 @nb.njit(cache=True, parallel=True)
 def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
     """Collision model: particles of ``moving`` closer than ``dist`` and approaching exchange
-    momentum with restitution e (equal masses, as in Koshizuka lab's MPS-Basic); positions
-    move by dt times the velocity change. Jacobi-style (reads the old velocities), so the
+    momentum with restitution e: equal masses between moving particles, infinite mass for
+    ``solid`` ones (walls do not move); positions move by dt times the velocity change. Jacobi-style (reads the old velocities), so the
     result does not depend on the order of the particles. Returns the number of contacts."""
     n, dim = pos.shape
     newv = vel.copy()
@@ -163,7 +163,7 @@ def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
                 e[a] /= r
                 vn += (vel[i, a] - vel[j, a]) * e[a]
             if vn > 0.0:
-                imp = 0.5 * (1.0 + restitution) * vn
+                imp = (1.0 + restitution) * vn * (0.5 if moving[j] else 1.0)
                 for a in range(dim):
                     newv[i, a] -= imp * e[a]
                 hits[i] += 1

@@ -170,8 +170,10 @@ def _dot(a, b):
 def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     """Conjugate gradients with a Jacobi preconditioner, from the initial guess ``x``.
 
-    Stops when ||b - A x|| <= rtol ||b||. Returns (iterations, final relative residual).
-    Sums run in a fixed order, so the result is the same on any thread count.
+    Stops when ||b - A x|| <= rtol ||b|| (recursive residual). Returns (iterations,
+    final relative residual). Serial, sums in a fixed order: the same result on any
+    thread count. Vector updates are fused into the matrix-vector product and the
+    dot products; the arithmetic is that of the textbook loop, term for term.
     """
     m = b.shape[0]
     bnorm = np.sqrt(_dot(b, b))
@@ -182,28 +184,47 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     for i in range(m):
         inv_d[i] = 1.0 / data[diag_pos[i]]
     r = np.empty(m)
-    _matvec(indptr, indices, data, x, r)
-    for i in range(m):
-        r[i] = b[i] - r[i]
-    z = r * inv_d
-    p = z.copy()
-    rz = _dot(r, z)
+    z = np.empty(m)
+    p = np.empty(m)
     q = np.empty(m)
-    res = np.sqrt(_dot(r, r)) / bnorm
+    rr = 0.0
+    rz = 0.0
+    for i in range(m):
+        s = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            s += data[k] * x[indices[k]]
+        ri = b[i] - s
+        r[i] = ri
+        zi = ri * inv_d[i]
+        z[i] = zi
+        p[i] = zi
+        rr += ri * ri
+        rz += ri * zi
+    res = np.sqrt(rr) / bnorm
     it = 0
     while res > rtol and it < maxiter:
-        _matvec(indptr, indices, data, p, q)
-        alpha = rz / _dot(p, q)
+        pq = 0.0
+        for i in range(m):
+            s = 0.0
+            for k in range(indptr[i], indptr[i + 1]):
+                s += data[k] * p[indices[k]]
+            q[i] = s
+            pq += p[i] * s
+        alpha = rz / pq
+        rr = 0.0
+        rz_new = 0.0
         for i in range(m):
             x[i] += alpha * p[i]
-            r[i] -= alpha * q[i]
-        res = np.sqrt(_dot(r, r)) / bnorm
+            ri = r[i] - alpha * q[i]
+            r[i] = ri
+            rr += ri * ri
+            zi = ri * inv_d[i]
+            z[i] = zi
+            rz_new += ri * zi
+        res = np.sqrt(rr) / bnorm
         it += 1
         if res <= rtol:
             break
-        for i in range(m):
-            z[i] = r[i] * inv_d[i]
-        rz_new = _dot(r, z)
         beta = rz_new / rz
         rz = rz_new
         for i in range(m):
@@ -211,27 +232,470 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     return it, res
 
 
+# ---------------------------------------------------------------- Eisenstat-type preconditioners
+#
+# SSOR (symmetric Gauss-Seidel for omega = 1), DIC and MIC all have the form
+#     M = (E + L) E^-1 (E + L^T),   A = L + D + L^T  (L strictly lower, D diagonal),
+# and differ only in the diagonal E. With S = E^1/2, K' = I + S^-1 L S^-1 and
+# C = D/E - 2, the preconditioned operator is
+#     K'^-1 A' K'^-T v = t + K'^-1 (v + C t),   t = K'^-T v,   A' = S^-1 A S^-1,
+# (Eisenstat 1981): one backward and one forward sweep, i.e. one pass over the
+# matrix per iteration, instead of a product plus two sweeps. CG runs on that
+# operator; x is updated in the original space through t, and the true residual
+# r = S K' r_hat is checked (half a pass) only when the cheap estimate says done.
+
+
+@nb.njit(cache=True)
+def _split_lower_upper(indptr, indices, data, diag_pos):
+    """Strict lower and strict upper parts of A by rows (int32 indices) and its diagonal."""
+    m = indptr.shape[0] - 1
+    lptr = np.zeros(m + 1, np.int64)
+    uptr = np.zeros(m + 1, np.int64)
+    for i in range(m):
+        nl = 0
+        nu = 0
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j < i:
+                nl += 1
+            elif j > i:
+                nu += 1
+        lptr[i + 1] = lptr[i] + nl
+        uptr[i + 1] = uptr[i] + nu
+    lidx = np.empty(lptr[m], np.int32)
+    lval = np.empty(lptr[m])
+    uidx = np.empty(uptr[m], np.int32)
+    uval = np.empty(uptr[m])
+    d = np.empty(m)
+    for i in range(m):
+        a = lptr[i]
+        c = uptr[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j < i:
+                lidx[a] = j
+                lval[a] = data[k]
+                a += 1
+            elif j > i:
+                uidx[c] = j
+                uval[c] = data[k]
+                c += 1
+        d[i] = data[diag_pos[i]]
+    return lptr, lidx, lval, uptr, uidx, uval, d
+
+
+@nb.njit(cache=True)
+def _dic_diagonal(lptr, lidx, lval, uptr, uval, d, tau, sigma):
+    """Diagonal E of a (modified) diagonal incomplete Cholesky, M = (E+L) E^-1 (E+L^T).
+
+    tau = 0: diag(M) = diag(A) (DIC); tau = 1: M 1 = A 1 (MIC); between: relaxed.
+    Where E_i would fall below sigma * D_i the unmodified value D_i is used.
+    """
+    m = d.shape[0]
+    cs = np.empty(m)  # column sums of L = sums of the strict upper rows
+    for j in range(m):
+        s = 0.0
+        for k in range(uptr[j], uptr[j + 1]):
+            s += uval[k]
+        cs[j] = s
+    e = np.empty(m)
+    for i in range(m):
+        s = d[i]
+        for k in range(lptr[i], lptr[i + 1]):
+            j = lidx[k]
+            l = lval[k]
+            s -= l / e[j] * (l + tau * (cs[j] - l))
+        if s < sigma * d[i]:
+            s = d[i]
+        e[i] = s
+    return e
+
+
+@nb.njit(cache=True)
+def _scale_parts(lptr, lidx, lval, uptr, uidx, uval, e):
+    """In place: L'_ij = L_ij / sqrt(E_i E_j) (and likewise U); returns S^-1 = 1/sqrt(E)."""
+    m = e.shape[0]
+    sinv = np.empty(m)
+    for i in range(m):
+        sinv[i] = 1.0 / np.sqrt(e[i])
+    for i in range(m):
+        si = sinv[i]
+        for k in range(lptr[i], lptr[i + 1]):
+            lval[k] *= si * sinv[lidx[k]]
+        for k in range(uptr[i], uptr[i + 1]):
+            uval[k] *= si * sinv[uidx[k]]
+    return sinv
+
+
+@nb.njit(cache=True)
+def _true_residual(indptr, indices, data, b, x, r):
+    s2 = 0.0
+    for i in range(b.shape[0]):
+        s = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            s += data[k] * x[indices[k]]
+        ri = b[i] - s
+        r[i] = ri
+        s2 += ri * ri
+    return np.sqrt(s2)
+
+
+@nb.njit(cache=True)
+def pcg_eisenstat(indptr, indices, data, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv, b, x, rtol, maxiter):
+    """CG on K'^-1 A' K'^-T (see above) from the initial guess ``x``; ``lval``/``uval`` already scaled.
+
+    Stops when the true relative residual ||b - A x|| / ||b|| <= rtol (checked with a
+    full product at the end). Returns (iterations, final relative residual). Serial.
+    """
+    m = b.shape[0]
+    bnorm = np.sqrt(_dot(b, b))
+    if bnorm == 0.0:
+        x[:] = 0.0
+        return 0, 0.0
+    c = np.empty(m)
+    for i in range(m):
+        c[i] = d[i] / e[i] - 2.0
+    r = np.empty(m)  # preconditioned residual r_hat
+    p = np.zeros(m)
+    t = np.empty(m)
+    u = np.empty(m)
+    q = np.empty(m)
+    xs = np.empty(m)  # x' = S x
+    it = 0
+    res = 0.0
+    while True:  # one pass unless the final check fails (rounding drift): then restart from x
+        rnorm = _true_residual(indptr, indices, data, b, x, r)
+        res = rnorm / bnorm
+        if res <= rtol or it >= maxiter:
+            return it, res
+        # r_hat = K'^-1 S^-1 r,  x' = S x
+        rr = 0.0
+        for i in range(m):
+            s = r[i] * sinv[i]
+            for k in range(lptr[i], lptr[i + 1]):
+                s -= lval[k] * r[lidx[k]]
+            r[i] = s
+            rr += s * s
+            xs[i] = x[i] / sinv[i]
+        ratio = rnorm / np.sqrt(rr)
+        beta = 0.0
+        converged = False
+        while it < maxiter:
+            # backward sweep t = K'^-T p (p = r + beta p fused in), u = p + C t
+            for i in range(m - 1, -1, -1):
+                pi = r[i] + beta * p[i]
+                p[i] = pi
+                s = pi
+                for k in range(uptr[i], uptr[i + 1]):
+                    s -= uval[k] * t[uidx[k]]
+                t[i] = s
+                u[i] = pi + c[i] * s
+            # forward sweep w = K'^-1 u, q = t + w, p.q
+            pq = 0.0
+            for i in range(m):
+                s = u[i]
+                for k in range(lptr[i], lptr[i + 1]):
+                    s -= lval[k] * u[lidx[k]]
+                u[i] = s
+                qi = t[i] + s
+                q[i] = qi
+                pq += p[i] * qi
+            alpha = rr / pq
+            rr_new = 0.0
+            for i in range(m):
+                xs[i] += alpha * t[i]
+                ri = r[i] - alpha * q[i]
+                r[i] = ri
+                rr_new += ri * ri
+            it += 1
+            if ratio * np.sqrt(rr_new) <= rtol * bnorm:
+                # true residual S K' r_hat (half a pass); refresh the estimate's ratio
+                s2 = 0.0
+                for i in range(m):
+                    s = r[i]
+                    for k in range(lptr[i], lptr[i + 1]):
+                        s += lval[k] * r[lidx[k]]
+                    s /= sinv[i]
+                    s2 += s * s
+                ratio = np.sqrt(s2 / rr_new)
+                if np.sqrt(s2) <= rtol * bnorm:
+                    converged = True
+            if converged:
+                break
+            beta = rr_new / rr
+            rr = rr_new
+        for i in range(m):
+            x[i] = xs[i] * sinv[i]
+        if not converged:
+            res = _true_residual(indptr, indices, data, b, x, r) / bnorm
+            return it, res
+        p[:] = 0.0
+
+
+# ---------------------------------------------------------------- IC(0)
+
+
+@nb.njit(cache=True)
+def _ic0(indptr, indices, data, diag_pos):
+    """Incomplete Cholesky A ~ L L^T on A's lower pattern (rows column-sorted).
+
+    Returns (lptr, lidx, lval, inv_diag, uptr, uidx, uval): the strict lower part of L
+    by rows, 1/L_ii, and the strict upper part of L^T by rows (= L by columns).
+    A non-positive pivot (impossible for the M-matrices of eq 41) falls back to A_ii.
+    """
+    m = indptr.shape[0] - 1
+    lptr = np.zeros(m + 1, np.int64)
+    for i in range(m):
+        n = 0
+        for k in range(indptr[i], indptr[i + 1]):
+            if indices[k] < i:
+                n += 1
+        lptr[i + 1] = lptr[i] + n
+    nl = lptr[m]
+    lidx = np.empty(nl, np.int32)
+    lval = np.empty(nl)
+    for i in range(m):
+        a = lptr[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j < i:
+                # insertion sort by column as we go
+                q = a
+                while q > lptr[i] and lidx[q - 1] > j:
+                    lidx[q] = lidx[q - 1]
+                    lval[q] = lval[q - 1]
+                    q -= 1
+                lidx[q] = j
+                lval[q] = data[k]
+                a += 1
+    diag = np.empty(m)
+    inv_diag = np.empty(m)
+    where = np.full(m, -1, np.int64)
+    for i in range(m):
+        for q in range(lptr[i], lptr[i + 1]):
+            where[lidx[q]] = q
+        dsum = data[diag_pos[i]]
+        for q in range(lptr[i], lptr[i + 1]):
+            k = lidx[q]
+            s = lval[q]
+            for qq in range(lptr[k], lptr[k + 1]):
+                w = where[lidx[qq]]
+                if w >= 0 and w < q:
+                    s -= lval[w] * lval[qq]
+            s *= inv_diag[k]
+            lval[q] = s
+            dsum -= s * s
+        if dsum <= 0.0:
+            dsum = data[diag_pos[i]]
+        diag[i] = np.sqrt(dsum)
+        inv_diag[i] = 1.0 / diag[i]
+        for q in range(lptr[i], lptr[i + 1]):
+            where[lidx[q]] = -1
+    # transpose: upper rows of L^T
+    uptr = np.zeros(m + 1, np.int64)
+    for q in range(nl):
+        uptr[lidx[q] + 1] += 1
+    for j in range(m):
+        uptr[j + 1] += uptr[j]
+    fill = uptr[:-1].copy()
+    uidx = np.empty(nl, np.int32)
+    uval = np.empty(nl)
+    for i in range(m):
+        for q in range(lptr[i], lptr[i + 1]):
+            j = lidx[q]
+            uidx[fill[j]] = i
+            uval[fill[j]] = lval[q]
+            fill[j] += 1
+    return lptr, lidx, lval, inv_diag, uptr, uidx, uval
+
+
+@nb.njit(cache=True)
+def pcg_ic(indptr, indices, data, lptr, lidx, lval, inv_diag, uptr, uidx, uval, b, x, rtol, maxiter):
+    """PCG with M = L L^T (from :func:`_ic0`), from the initial guess ``x``.
+
+    Stops when ||b - A x|| <= rtol ||b|| (recursive residual). Serial. Returns
+    (iterations, final relative residual).
+    """
+    m = b.shape[0]
+    bnorm = np.sqrt(_dot(b, b))
+    if bnorm == 0.0:
+        x[:] = 0.0
+        return 0, 0.0
+    r = np.empty(m)
+    z = np.empty(m)
+    p = np.empty(m)
+    q = np.empty(m)
+    res = _true_residual(indptr, indices, data, b, x, r) / bnorm
+    if res <= rtol:
+        return 0, res
+    rz = _ic_apply(lptr, lidx, lval, inv_diag, uptr, uidx, uval, r, z)
+    for i in range(m):
+        p[i] = z[i]
+    it = 0
+    while it < maxiter:
+        pq = 0.0
+        for i in range(m):
+            s = 0.0
+            for k in range(indptr[i], indptr[i + 1]):
+                s += data[k] * p[indices[k]]
+            q[i] = s
+            pq += p[i] * s
+        alpha = rz / pq
+        rr = 0.0
+        for i in range(m):
+            x[i] += alpha * p[i]
+            ri = r[i] - alpha * q[i]
+            r[i] = ri
+            rr += ri * ri
+        res = np.sqrt(rr) / bnorm
+        it += 1
+        if res <= rtol:
+            break
+        rz_new = _ic_apply(lptr, lidx, lval, inv_diag, uptr, uidx, uval, r, z)
+        beta = rz_new / rz
+        rz = rz_new
+        for i in range(m):
+            p[i] = z[i] + beta * p[i]
+    return it, res
+
+
+@nb.njit(cache=True)
+def _ic_apply(lptr, lidx, lval, inv_diag, uptr, uidx, uval, r, z):
+    """z = (L L^T)^-1 r; returns r.z."""
+    m = r.shape[0]
+    for i in range(m):
+        s = r[i]
+        for k in range(lptr[i], lptr[i + 1]):
+            s -= lval[k] * z[lidx[k]]
+        z[i] = s * inv_diag[i]
+    rz = 0.0
+    for i in range(m - 1, -1, -1):
+        s = z[i]
+        for k in range(uptr[i], uptr[i + 1]):
+            s -= uval[k] * z[uidx[k]]
+        zi = s * inv_diag[i]
+        z[i] = zi
+        rz += r[i] * zi
+    return rz
+
+
+# ---------------------------------------------------------------- ordering
+
+
+@nb.njit(cache=True)
+def _permute_csr(indptr, indices, data, perm):
+    """P A P^T for the ordering ``perm`` (new row i = old row perm[i]), int32 indices.
+
+    Each row keeps its entries in their stored order, so every row sum (and hence a
+    matrix-vector product) is bitwise that of the original row. Returns
+    (indptr, indices, data, diag_pos).
+    """
+    m = indptr.shape[0] - 1
+    iperm = np.empty(m, np.int64)
+    for i in range(m):
+        iperm[perm[i]] = i
+    nptr = np.zeros(m + 1, np.int64)
+    for i in range(m):
+        o = perm[i]
+        nptr[i + 1] = nptr[i] + indptr[o + 1] - indptr[o]
+    nidx = np.empty(nptr[m], np.int32)
+    nval = np.empty(nptr[m])
+    dpos = np.full(m, -1, np.int64)
+    for i in range(m):
+        o = perm[i]
+        a = nptr[i]
+        for k in range(indptr[o], indptr[o + 1]):
+            j = iperm[indices[k]]
+            nidx[a] = j
+            nval[a] = data[k]
+            if j == i:
+                dpos[i] = a
+            a += 1
+    return nptr, nidx, nval, dpos
+
+
+def rcm_order(A):
+    """Reverse Cuthill-McKee ordering of A's graph (deterministic, ~1 ms for 5 k rows).
+
+    Triangular preconditioners (SSOR, DIC/MIC, IC(0)) converge markedly faster in this
+    order than in particle order, where the wall particles come after all fluid ones.
+    """
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    return reverse_cuthill_mckee(A, symmetric_mode=True).astype(np.int64)
+
+
+# ---------------------------------------------------------------- entry point
+
+PRECONDITIONERS = ("jacobi", "ssor", "dic", "mic", "ic0", "amg")
+SSOR_OMEGA = 1.5
+MIC_TAU = 0.97
+MIC_SIGMA = 0.25
+REORDER = True
+
+
 def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
-    """Solve the SPD system A x = b to relative residual ``rtol``; returns (x, iterations, residual)."""
+    """Solve the SPD system A x = b to relative residual ``rtol``; returns (x, iterations, residual).
+
+    ``x0`` is the initial guess; the residual returned is the true ||b - A x|| / ||b||
+    (for "jacobi" and "ic0", CG's recursive residual, which agrees to rounding).
+    ``preconditioner``:
+
+    - "jacobi": diagonal;
+    - "ssor" (omega = SSOR_OMEGA), "dic" (diagonal incomplete Cholesky), "mic"
+      (modified DIC, relaxation MIC_TAU): M = (E + L) E^-1 (E + L^T), applied with the
+      Eisenstat trick, i.e. one pass over A per iteration;
+    - "ic0": incomplete Cholesky without fill (a product and two sweeps per iteration);
+    - "amg": pyamg smoothed aggregation, set up on every call.
+
+    The triangular ones work in reverse Cuthill-McKee order (``REORDER``). All but "amg"
+    are serial compiled loops: the same answer on every run and any thread count.
+    """
     x = np.array(x0, dtype=np.float64, copy=True)
+    b = np.ascontiguousarray(b, dtype=np.float64)
     if preconditioner == "jacobi":
         it, res = pcg_jacobi(A.indptr, A.indices, A.data, diag_pos, b, x, rtol, maxiter)
         return x, int(it), float(res)
-    import scipy.sparse.linalg as spla
-
+    if preconditioner in ("ssor", "dic", "mic", "ic0"):
+        if REORDER and A.shape[0] > 1:
+            perm = rcm_order(A)
+            ip, ix, dv, dp = _permute_csr(A.indptr, A.indices, A.data, perm)
+            bp, xp = b[perm], x[perm]
+        else:
+            perm = None
+            ip, ix, dv, dp, bp, xp = A.indptr, A.indices, A.data, diag_pos, b, x
+        if preconditioner == "ic0":
+            f = _ic0(ip, ix, dv, dp)
+            it, res = pcg_ic(ip, ix, dv, *f, bp, xp, rtol, maxiter)
+        else:
+            lptr, lidx, lval, uptr, uidx, uval, d = _split_lower_upper(ip, ix, dv, dp)
+            if preconditioner == "ssor":
+                e = d / SSOR_OMEGA
+            else:
+                tau = MIC_TAU if preconditioner == "mic" else 0.0
+                e = _dic_diagonal(lptr, lidx, lval, uptr, uval, d, tau, MIC_SIGMA)
+            sinv = _scale_parts(lptr, lidx, lval, uptr, uidx, uval, e)
+            it, res = pcg_eisenstat(ip, ix, dv, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv,
+                                    bp, xp, rtol, maxiter)
+        if perm is not None:
+            x[perm] = xp
+        else:
+            x = xp
+        return x, int(it), float(res)
     if preconditioner == "amg":
         import pyamg
+        import scipy.sparse.linalg as spla
 
-        ml = pyamg.smoothed_aggregation_solver(A, symmetry="hermitian")
+        # on a copy: pyamg sorts the column indices of its argument in place, which
+        # would leave the caller's diag_pos pointing at the wrong entries
+        ml = pyamg.smoothed_aggregation_solver(A.copy(), symmetry="hermitian")
         M = ml.aspreconditioner(cycle="V")
-    else:  # ic0 stand-in: scipy's incomplete LU on the SPD matrix
-        ilu = spla.spilu(A.tocsc(), drop_tol=0.0, fill_factor=1.0)
-        M = spla.LinearOperator(A.shape, ilu.solve)
-    count = [0]
+        count = [0]
 
-    def cb(_):
-        count[0] += 1
+        def cb(_):
+            count[0] += 1
 
-    x, info = spla.cg(A, b, x0=x, rtol=rtol, maxiter=maxiter, M=M, callback=cb)
-    res = float(np.linalg.norm(b - A @ x) / max(np.linalg.norm(b), 1e-300))
-    return x, count[0], res
+        x, info = spla.cg(A, b, x0=x, rtol=rtol, maxiter=maxiter, M=M, callback=cb)
+        res = float(np.linalg.norm(b - A @ x) / max(np.linalg.norm(b), 1e-300))
+        return x, count[0], res
+    raise ValueError(f"unknown preconditioner {preconditioner!r}; expected one of {PRECONDITIONERS}")

@@ -121,7 +121,8 @@ class MPSSimulation(ParticleSimulation):
             self.stats["collisions"] += int(op.collide(pos, vel, ptr, idx, s.collision_distance * self.l0,
                                                        s.restitution, self.fluid, self._carries_pressure | self.dummy,
                                                        dt, self.period))
-            ptr, idx = self._neighbors(pos)
+        self.walls.apply(pos, vel, self.fluid)
+        ptr, idx = self._neighbors(pos)
         n_star = op.number_density(pos, ptr, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
         p, surface = self.pressure_equation(pos, dt, n_star, self.pressure)
@@ -129,6 +130,7 @@ class MPSSimulation(ParticleSimulation):
         f = self.fluid
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
+        self.walls.apply(pos, vel, f)
         self.pos, self.vel = pos, vel
         self.pressure = p
         self.pressure_temporal = p

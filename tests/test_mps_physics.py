@@ -1,0 +1,94 @@
+"""MPS against references: hydrostatic pressure, Martin & Moyce's dam-break front, 3D run sanity.
+
+These are real (short) simulations; their figures are printed for the issue notes.
+"""
+import math
+
+import numpy as np
+import pytest
+
+import mpsflow
+from mpsflow.validation import front_errors
+
+QUIET = ["output.progress=false", "output.animation=false", "output.vtu=false", "output.plot=false"]
+
+
+def _conserved(result, case):
+    s = result.sim
+    assert int(s.fluid.sum()) == s.n_fluid0
+    assert np.isfinite(result.pos).all() and np.isfinite(result.vel).all() and np.isfinite(result.pressure).all()
+    assert s.leaked().size == 0  # no fluid particle beyond a wall face
+
+
+@pytest.fixture(scope="module")
+def hydrostatic():
+    case = mpsflow.load_case("hydrostatic_2d", QUIET + ["time.end=1.5"])
+    return case, mpsflow.run(case)
+
+
+def test_hydrostatic_mean_bottom_pressure(hydrostatic):
+    case, res = hydrostatic
+    rho, g, H = case.fluid.density, 9.81, 0.5
+    t = res.probes["time"]
+    p = res.probes["bottom"] / (rho * g * H)
+    settled = t >= 0.5
+    mean, std = p[settled].mean(), p[settled].std()
+    print(f"\nhydrostatic_2d (l0 = 0.01, standard MPS): bottom p mean {mean:.4f} rho g H, std {100 * std:.2f}%")
+    assert abs(mean - 1.0) <= 0.02
+    _conserved(res, case)
+
+
+def test_hydrostatic_profile_follows_rho_g_depth(hydrostatic):
+    case, res = hydrostatic
+    f = res.kind == 0
+    y, p = res.pos[f, 1], res.pressure[f]
+    rho, g, H = case.fluid.density, 9.81, 0.5
+    # mean over horizontal bands: the pressure grows linearly with depth
+    edges = np.linspace(0.05, 0.45, 5)
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        band = (y >= lo) & (y < hi)
+        want = rho * g * (H - 0.5 * (lo + hi))
+        assert abs(p[band].mean() - want) <= 0.15 * rho * g * H
+
+
+def _front(spacing, end=0.27):
+    case = mpsflow.load_case("dam_break_2d", QUIET + [f"time.end={end}", f"particles.spacing={spacing}"])
+    res = mpsflow.run(case)
+    _conserved(res, case)
+    return case, res
+
+
+@pytest.fixture(scope="module")
+def fronts():
+    l0 = 0.00292
+    return {k: _front(l0 * f) for k, f in (("l0", 1.0), ("fine", 1 / math.sqrt(2)))}
+
+
+def test_dam_break_front_against_martin_moyce(fronts):
+    case, res = fronts["l0"]
+    base, best, shift = front_errors(res.probes["time"], res.probes["front"], 0.146)
+    print(f"\ndam_break_2d l0: RMS {100 * base:.2f}% unshifted, {100 * best:.2f}% with shift {shift:+.3f}")
+    assert best <= 0.05
+    assert 0.0 <= shift <= 0.5  # MPS runs ahead of the experiment (finite gate opening there)
+
+
+def test_dam_break_two_spacings_agree(fronts):
+    (_, a), (_, b) = fronts["l0"], fronts["fine"]
+    L = 0.146
+    T = np.linspace(0.5, 3.0, 26) / math.sqrt(2 * 9.81 / L)
+    za = np.interp(T, a.probes["time"], a.probes["front"])
+    zb = np.interp(T, b.probes["time"], b.probes["front"])
+    rel = np.abs(za - zb) / zb
+    base, best, shift = front_errors(b.probes["time"], b.probes["front"], L)
+    print(f"\ndam_break_2d l0/sqrt2: RMS {100 * base:.2f}% unshifted, {100 * best:.2f}% shifted {shift:+.3f};"
+          f" max front difference between spacings {100 * rel.max():.2f}%")
+    assert rel.max() <= 0.03
+
+
+def test_dam_break_3d_runs_clean():
+    case = mpsflow.load_case("dam_break_3d", QUIET + ["time.end=0.12", "particles.spacing=0.03"])
+    res = mpsflow.run(case)
+    _conserved(res, case)
+    # the column collapses: its front moves downstream, and the obstacle probe sees no pressure yet
+    assert res.probes["front"][-1] > 0.2 + 0.03
+    assert res.summary["steps"] > 10
