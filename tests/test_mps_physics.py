@@ -60,8 +60,10 @@ def _front(spacing, end=0.27):
 
 @pytest.fixture(scope="module")
 def fronts():
+    # the shipped l0 and a coarser sqrt(2) l0 keep `make test` short; `make validate` runs
+    # the shipped l0 against l0/sqrt(2) (figures in docs/validation.md)
     l0 = 0.00292
-    return {k: _front(l0 * f) for k, f in (("l0", 1.0), ("fine", 1 / math.sqrt(2)))}
+    return {k: _front(l0 * f) for k, f in (("l0", 1.0), ("coarse", math.sqrt(2)))}
 
 
 def test_dam_break_front_against_martin_moyce(fronts):
@@ -73,14 +75,14 @@ def test_dam_break_front_against_martin_moyce(fronts):
 
 
 def test_dam_break_two_spacings_agree(fronts):
-    (_, a), (_, b) = fronts["l0"], fronts["fine"]
+    (_, b), (_, a) = fronts["l0"], fronts["coarse"]
     L = 0.146
     T = np.linspace(0.5, 3.0, 26) / math.sqrt(2 * 9.81 / L)
     za = np.interp(T, a.probes["time"], a.probes["front"])
     zb = np.interp(T, b.probes["time"], b.probes["front"])
     rel = np.abs(za - zb) / zb
     base, best, shift = front_errors(b.probes["time"], b.probes["front"], L)
-    print(f"\ndam_break_2d l0/sqrt2: RMS {100 * base:.2f}% unshifted, {100 * best:.2f}% shifted {shift:+.3f};"
+    print(f"\ndam_break_2d l0 (vs sqrt2 l0): RMS {100 * base:.2f}% unshifted, {100 * best:.2f}% shifted {shift:+.3f};"
           f" max front difference between spacings {100 * rel.max():.2f}%")
     assert rel.max() <= 0.03
 

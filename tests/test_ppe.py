@@ -17,13 +17,13 @@ ALL = COMPILED + ("amg",)
 
 def _capture(case, steps, overrides=()):
     """(A, diag_pos, b, x0) of the pressure solves of the first ``steps`` steps of a case."""
-    c = mpsflow.load_case(case, ["output.animation=false", "solver.preconditioner=ic0", *overrides])
+    c = mpsflow.load_case(case, ["output.animation=false", *overrides])
     got = []
     real = mps_solver.solve_spd
 
     def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
         got.append((A.copy(), diag_pos.copy(), np.array(b), np.array(x0)))
-        return real(A, diag_pos, b, x0, rtol, maxiter, "mic")
+        return real(A, diag_pos, b, x0, rtol, maxiter, "mic")  # fast; the trajectory agrees to rtol
 
     mps_solver.solve_spd = spy
     try:

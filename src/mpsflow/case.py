@@ -84,14 +84,21 @@ class Solver(_Section):
     re_gradient: float = Field(default=2.1, gt=1.0, le=5.0)
     re_laplacian: float = Field(default=3.1, gt=1.0, le=5.0)
     surface_threshold: float = Field(default=0.97, gt=0, lt=1.0)  # beta
+    # "number_density": n* < beta n0 (Koshizuka & Oka). "distribution": also require an
+    # asymmetric neighbourhood, |sum_j r_ij| > distribution_threshold l0 (Khayyer et al. 2009)
+    surface_detection: Literal["number_density", "distribution"] = "number_density"
+    distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)
     clamp_negative_pressure: bool = True
+    # seed sections 25-26: report the pressure P[n+1] that satisfies the time-discrete N-S
+    # equation at the new positions U[n+1], instead of the temporary P* (eq 41)
+    real_pressure: bool = False
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0)
-    preconditioner: Literal["jacobi", "ic0", "amg"] = "jacobi"
+    preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg"] = "mic"  # see docs/performance.md
     neighbor_skin: float = Field(default=0.4, ge=0, le=2.0)  # Verlet skin, in l0
 
 

@@ -198,3 +198,59 @@ def weighted_average(points, pos, values, re, src, period):
         s = den.sum()
         out[p] = num.sum() / s if s > 0 else 0.0
     return out
+
+
+@nb.njit(cache=True, parallel=True)
+def neighbor_offset(pos, ptr, idx, re, src, dst, period):
+    """|sum_j (r_j - r_i)| over ``src`` neighbours within re: ~0 inside a full
+    neighbourhood, large (several l0) where one side is missing (a free surface).
+    Used by the distribution free-surface criterion (Khayyer et al. 2009; MPS-Basic)."""
+    n, dim = pos.shape
+    out = np.zeros(n)
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        s = np.zeros(dim)
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                d = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += d * d
+            if r2 < re * re:
+                for a in range(dim):
+                    s[a] += min_image(pos[j, a] - pos[i, a], period[a])
+        t = 0.0
+        for a in range(dim):
+            t += s[a] * s[a]
+        out[i] = np.sqrt(t)
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
+    """Divergence model (the inner product form of eq 19):
+    <div u>_i = (d/n0) sum_j (u_j - u_i) . r_ij / |r_ij|^2 w(r_ij); ``coef`` = d/n0."""
+    n, dim = pos.shape
+    out = np.zeros(n)
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        s = 0.0
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            dot = 0.0
+            for a in range(dim):
+                d = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += d * d
+                dot += (u[j, a] - u[i, a]) * d
+            w = weight(np.sqrt(r2), re)
+            if w > 0.0:
+                s += dot * w / r2
+        out[i] = coef * s
+    return out

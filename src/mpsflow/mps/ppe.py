@@ -148,16 +148,6 @@ def anchor_floating_clusters(A, diag_pos, anchored, key, anchor_value) -> int:
     return ncomp
 
 
-@nb.njit(cache=True, parallel=True)
-def _matvec(indptr, indices, data, x, out):
-    m = out.shape[0]
-    for i in nb.prange(m):
-        s = 0.0
-        for k in range(indptr[i], indptr[i + 1]):
-            s += data[k] * x[indices[k]]
-        out[i] = s
-
-
 @nb.njit(cache=True)
 def _dot(a, b):
     s = 0.0
@@ -243,92 +233,87 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
 # matrix per iteration, instead of a product plus two sweeps. CG runs on that
 # operator; x is updated in the original space through t, and the true residual
 # r = S K' r_hat is checked (half a pass) only when the cheap estimate says done.
+# All of it works in the ordering ``perm`` (new row i = old row perm[i]); the true
+# residual at the start and the end is computed with A itself, in its own order.
 
 
 @nb.njit(cache=True)
-def _split_lower_upper(indptr, indices, data, diag_pos):
-    """Strict lower and strict upper parts of A by rows (int32 indices) and its diagonal."""
-    m = indptr.shape[0] - 1
-    lptr = np.zeros(m + 1, np.int64)
-    uptr = np.zeros(m + 1, np.int64)
-    for i in range(m):
-        nl = 0
-        nu = 0
-        for k in range(indptr[i], indptr[i + 1]):
-            j = indices[k]
-            if j < i:
-                nl += 1
-            elif j > i:
-                nu += 1
-        lptr[i + 1] = lptr[i] + nl
-        uptr[i + 1] = uptr[i] + nu
-    lidx = np.empty(lptr[m], np.int32)
-    lval = np.empty(lptr[m])
-    uidx = np.empty(uptr[m], np.int32)
-    uval = np.empty(uptr[m])
-    d = np.empty(m)
-    for i in range(m):
-        a = lptr[i]
-        c = uptr[i]
-        for k in range(indptr[i], indptr[i + 1]):
-            j = indices[k]
-            if j < i:
-                lidx[a] = j
-                lval[a] = data[k]
-                a += 1
-            elif j > i:
-                uidx[c] = j
-                uval[c] = data[k]
-                c += 1
-        d[i] = data[diag_pos[i]]
-    return lptr, lidx, lval, uptr, uidx, uval, d
+def _eisenstat_setup(indptr, indices, data, diag_pos, perm, omega, tau, sigma):
+    """Everything pcg_eisenstat needs, in one pass over A plus one over its upper part.
 
-
-@nb.njit(cache=True)
-def _dic_diagonal(lptr, lidx, lval, uptr, uval, d, tau, sigma):
-    """Diagonal E of a (modified) diagonal incomplete Cholesky, M = (E+L) E^-1 (E+L^T).
-
-    tau = 0: diag(M) = diag(A) (DIC); tau = 1: M 1 = A 1 (MIC); between: relaxed.
-    Where E_i would fall below sigma * D_i the unmodified value D_i is used.
+    Splits P A P^T into strict lower and upper rows (int32 indices), computes the
+    diagonal E and scales both parts by S^-1 = E^-1/2 on either side. ``omega`` > 0:
+    SSOR, E = D/omega; otherwise (M)DIC with relaxation ``tau`` (0: DIC, 1: MIC),
+    E_i = D_i - sum_j<i (L_ij/E_j) (L_ij + tau (c_j - L_ij)), c_j the j-th column sum
+    of L, so that diag(M) = diag(A) (tau = 0) or M 1 = A 1 (tau = 1); where E_i
+    would fall below sigma D_i, E_i = D_i. Returns (lptr, lidx, lval, uptr, uidx,
+    uval, d, e, sinv).
     """
-    m = d.shape[0]
-    cs = np.empty(m)  # column sums of L = sums of the strict upper rows
-    for j in range(m):
-        s = 0.0
-        for k in range(uptr[j], uptr[j + 1]):
-            s += uval[k]
-        cs[j] = s
+    m = indptr.shape[0] - 1
+    nnz = indptr[m]
+    iperm = np.empty(m, np.int64)
+    for i in range(m):
+        iperm[perm[i]] = i
+    lptr = np.empty(m + 1, np.int64)
+    uptr = np.empty(m + 1, np.int64)
+    lidx = np.empty(nnz + 1, np.int32)
+    lval = np.empty(nnz + 1)
+    uidx = np.empty(nnz + 1, np.int32)
+    uval = np.empty(nnz + 1)
+    d = np.empty(m)
     e = np.empty(m)
-    for i in range(m):
-        s = d[i]
-        for k in range(lptr[i], lptr[i + 1]):
-            j = lidx[k]
-            l = lval[k]
-            s -= l / e[j] * (l + tau * (cs[j] - l))
-        if s < sigma * d[i]:
-            s = d[i]
-        e[i] = s
-    return e
-
-
-@nb.njit(cache=True)
-def _scale_parts(lptr, lidx, lval, uptr, uidx, uval, e):
-    """In place: L'_ij = L_ij / sqrt(E_i E_j) (and likewise U); returns S^-1 = 1/sqrt(E)."""
-    m = e.shape[0]
     sinv = np.empty(m)
+    cs = np.empty(m)
+    a = 0
+    c = 0
     for i in range(m):
-        sinv[i] = 1.0 / np.sqrt(e[i])
+        o = perm[i]
+        lptr[i] = a
+        uptr[i] = c
+        su = 0.0
+        for k in range(indptr[o], indptr[o + 1]):
+            # branch-free: lower and upper are a coin toss per entry, a branch mispredicts
+            j = iperm[indices[k]]
+            v = data[k]
+            lidx[a] = j
+            lval[a] = v
+            uidx[c] = j
+            uval[c] = v
+            lo = j < i
+            up = j > i
+            a += lo
+            c += up
+            su += v * up
+        cs[i] = su
+        di = data[diag_pos[o]]
+        d[i] = di
+        if omega > 0.0:
+            ei = di / omega
+        else:
+            ei = di
+            for k in range(lptr[i], a):
+                j = lidx[k]
+                l = lval[k]
+                ei -= l / e[j] * (l + tau * (cs[j] - l))
+            if ei < sigma * di:
+                ei = di
+        e[i] = ei
+        si = 1.0 / np.sqrt(ei)
+        sinv[i] = si
+        for k in range(lptr[i], a):
+            lval[k] *= si * sinv[lidx[k]]
+    lptr[m] = a
+    uptr[m] = c
     for i in range(m):
         si = sinv[i]
-        for k in range(lptr[i], lptr[i + 1]):
-            lval[k] *= si * sinv[lidx[k]]
         for k in range(uptr[i], uptr[i + 1]):
             uval[k] *= si * sinv[uidx[k]]
-    return sinv
+    return lptr, lidx[:a], lval[:a], uptr, uidx[:c], uval[:c], d, e, sinv
 
 
 @nb.njit(cache=True)
 def _true_residual(indptr, indices, data, b, x, r):
+    """r = b - A x; returns ||r||."""
     s2 = 0.0
     for i in range(b.shape[0]):
         s = 0.0
@@ -341,11 +326,13 @@ def _true_residual(indptr, indices, data, b, x, r):
 
 
 @nb.njit(cache=True)
-def pcg_eisenstat(indptr, indices, data, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv, b, x, rtol, maxiter):
-    """CG on K'^-1 A' K'^-T (see above) from the initial guess ``x``; ``lval``/``uval`` already scaled.
+def pcg_eisenstat(indptr, indices, data, perm, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv, b, x, rtol,
+                  maxiter):
+    """CG on K'^-1 A' K'^-T (see above) from the initial guess ``x`` (in A's order, updated in place).
 
-    Stops when the true relative residual ||b - A x|| / ||b|| <= rtol (checked with a
-    full product at the end). Returns (iterations, final relative residual). Serial.
+    ``lval``/``uval``/``d``/``e``/``sinv`` are in the order ``perm`` and already scaled.
+    Stops when the true relative residual ||b - A x|| / ||b|| <= rtol, checked with a
+    product by A at the end. Returns (iterations, final relative residual). Serial.
     """
     m = b.shape[0]
     bnorm = np.sqrt(_dot(b, b))
@@ -355,6 +342,7 @@ def pcg_eisenstat(indptr, indices, data, lptr, lidx, lval, uptr, uidx, uval, d, 
     c = np.empty(m)
     for i in range(m):
         c[i] = d[i] / e[i] - 2.0
+    r0 = np.empty(m)  # true residual, A's order
     r = np.empty(m)  # preconditioned residual r_hat
     p = np.zeros(m)
     t = np.empty(m)
@@ -362,23 +350,24 @@ def pcg_eisenstat(indptr, indices, data, lptr, lidx, lval, uptr, uidx, uval, d, 
     q = np.empty(m)
     xs = np.empty(m)  # x' = S x
     it = 0
-    res = 0.0
     while True:  # one pass unless the final check fails (rounding drift): then restart from x
-        rnorm = _true_residual(indptr, indices, data, b, x, r)
+        rnorm = _true_residual(indptr, indices, data, b, x, r0)
         res = rnorm / bnorm
         if res <= rtol or it >= maxiter:
             return it, res
-        # r_hat = K'^-1 S^-1 r,  x' = S x
+        # r_hat = K'^-1 S^-1 P r,  x' = S P x
         rr = 0.0
         for i in range(m):
-            s = r[i] * sinv[i]
+            o = perm[i]
+            s = r0[o] * sinv[i]
             for k in range(lptr[i], lptr[i + 1]):
                 s -= lval[k] * r[lidx[k]]
             r[i] = s
             rr += s * s
-            xs[i] = x[i] / sinv[i]
+            xs[i] = x[o] / sinv[i]
         ratio = rnorm / np.sqrt(rr)
         beta = 0.0
+        p[:] = 0.0
         converged = False
         while it < maxiter:
             # backward sweep t = K'^-T p (p = r + beta p fused in), u = p + C t
@@ -390,7 +379,7 @@ def pcg_eisenstat(indptr, indices, data, lptr, lidx, lval, uptr, uidx, uval, d, 
                     s -= uval[k] * t[uidx[k]]
                 t[i] = s
                 u[i] = pi + c[i] * s
-            # forward sweep w = K'^-1 u, q = t + w, p.q
+            # forward sweep w = K'^-1 u (in place in u), q = t + w, p.q
             pq = 0.0
             for i in range(m):
                 s = u[i]
@@ -418,18 +407,15 @@ def pcg_eisenstat(indptr, indices, data, lptr, lidx, lval, uptr, uidx, uval, d, 
                     s /= sinv[i]
                     s2 += s * s
                 ratio = np.sqrt(s2 / rr_new)
-                if np.sqrt(s2) <= rtol * bnorm:
-                    converged = True
+                converged = np.sqrt(s2) <= rtol * bnorm
             if converged:
                 break
             beta = rr_new / rr
             rr = rr_new
         for i in range(m):
-            x[i] = xs[i] * sinv[i]
+            x[perm[i]] = xs[i] * sinv[i]
         if not converged:
-            res = _true_residual(indptr, indices, data, b, x, r) / bnorm
-            return it, res
-        p[:] = 0.0
+            return it, _true_residual(indptr, indices, data, b, x, r0) / bnorm
 
 
 # ---------------------------------------------------------------- IC(0)
@@ -656,7 +642,17 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
     if preconditioner == "jacobi":
         it, res = pcg_jacobi(A.indptr, A.indices, A.data, diag_pos, b, x, rtol, maxiter)
         return x, int(it), float(res)
-    if preconditioner in ("ssor", "dic", "mic", "ic0"):
+    if preconditioner in ("ssor", "dic", "mic"):
+        m = A.shape[0]
+        perm = rcm_order(A) if REORDER and m > 1 else np.arange(m, dtype=np.int64)
+        omega = SSOR_OMEGA if preconditioner == "ssor" else 0.0
+        tau = MIC_TAU if preconditioner == "mic" else 0.0
+        lptr, lidx, lval, uptr, uidx, uval, d, e, sinv = _eisenstat_setup(A.indptr, A.indices, A.data, diag_pos,
+                                                                          perm, omega, tau, MIC_SIGMA)
+        it, res = pcg_eisenstat(A.indptr, A.indices, A.data, perm, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv,
+                                b, x, rtol, maxiter)
+        return x, int(it), float(res)
+    if preconditioner == "ic0":
         if REORDER and A.shape[0] > 1:
             perm = rcm_order(A)
             ip, ix, dv, dp = _permute_csr(A.indptr, A.indices, A.data, perm)
@@ -664,23 +660,10 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
         else:
             perm = None
             ip, ix, dv, dp, bp, xp = A.indptr, A.indices, A.data, diag_pos, b, x
-        if preconditioner == "ic0":
-            f = _ic0(ip, ix, dv, dp)
-            it, res = pcg_ic(ip, ix, dv, *f, bp, xp, rtol, maxiter)
-        else:
-            lptr, lidx, lval, uptr, uidx, uval, d = _split_lower_upper(ip, ix, dv, dp)
-            if preconditioner == "ssor":
-                e = d / SSOR_OMEGA
-            else:
-                tau = MIC_TAU if preconditioner == "mic" else 0.0
-                e = _dic_diagonal(lptr, lidx, lval, uptr, uval, d, tau, MIC_SIGMA)
-            sinv = _scale_parts(lptr, lidx, lval, uptr, uidx, uval, e)
-            it, res = pcg_eisenstat(ip, ix, dv, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv,
-                                    bp, xp, rtol, maxiter)
+        f = _ic0(ip, ix, dv, dp)
+        it, res = pcg_ic(ip, ix, dv, *f, bp, xp, rtol, maxiter)
         if perm is not None:
             x[perm] = xp
-        else:
-            x = xp
         return x, int(it), float(res)
     if preconditioner == "amg":
         import pyamg

@@ -40,6 +40,7 @@ class MPSSimulation(ParticleSimulation):
         self.stats = {"ppe_iterations": [], "negative_clamped": 0, "collisions": 0, "floating_clusters": 0}
         self.timers = {"neighbors": 0.0, "operators": 0.0, "ppe_assembly": 0.0, "ppe_solve": 0.0}
         self._carries_pressure = self.fluid | self.wall
+        self._everyone = np.ones(self.n, np.bool_)
 
     # ------------------------------------------------------------------ pieces of the step
     def _neighbors(self, pos):
@@ -65,10 +66,16 @@ class MPSSimulation(ParticleSimulation):
         return pos, vel
 
     def pressure_equation(self, pos, dt, n_star, x0):
-        """Assemble and solve eq 41 at the positions ``pos``; returns P (all particles)."""
+        """Assemble and solve eq 41 at the positions ``pos``; returns P* (all particles)."""
+        return self.solve_poisson(pos, dt, n_star, self.source(n_star), x0, "ppe_iterations")
+
+    def solve_poisson(self, pos, dt, n_star, rhs, x0, counter):
+        """Solve tau^2 (2d/(lambda n0)) sum_j w_ij (P_i - P_j) + alpha rho0 P_i = rhs_i (eq 41's
+        matrix) on the non-surface fluid and wall particles at ``pos`` (number density ``n_star``
+        there); P = 0 on the surface. Returns (P, surface mask)."""
         s = self.case.solver
         t = _time.perf_counter()
-        surface = (n_star < self.beta * self.n0) & self._carries_pressure
+        surface = self.detect_surface(pos, n_star)
         unknown_mask = self._carries_pressure & ~surface
         unknown = np.full(self.n, -1, np.int64)
         m = int(unknown_mask.sum())
@@ -79,7 +86,7 @@ class MPSSimulation(ParticleSimulation):
                                              coef, s.compressibility * self.rho0, m)
         self.stats["floating_clusters"] += anchor_floating_clusters(
             A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
-        b = self.source(n_star)[unknown_mask]
+        b = rhs[unknown_mask]
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
         x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner)
@@ -89,7 +96,7 @@ class MPSSimulation(ParticleSimulation):
                 f"step {self.step_count}, t = {self.time:.6g} s: pressure solve did not converge "
                 f"(relative residual {res:.3g} after {it} iterations, tolerance {s.tolerance:g}); "
                 "hint: reduce time.courant or raise solver.max_iterations")
-        self.stats["ppe_iterations"].append(it)
+        self.stats.setdefault(counter, []).append(it)
         p = np.zeros(self.n)
         p[unknown_mask] = x
         if s.clamp_negative_pressure:
@@ -98,9 +105,37 @@ class MPSSimulation(ParticleSimulation):
             p[neg] = 0.0
         return p, surface
 
+    def detect_surface(self, pos, n_star):
+        """Free-surface particles (Dirichlet P = 0): n* < beta n0 (Koshizuka & Oka), and with
+        ``surface_detection = "distribution"`` only where the neighbourhood is one-sided."""
+        s = self.case.solver
+        surface = (n_star < self.beta * self.n0) & self._carries_pressure
+        if s.surface_detection == "distribution":
+            off = op.neighbor_offset(pos, self.nlist.ptr, self.nlist.idx, self.re_l, self._everyone, surface,
+                                     self.period)
+            surface &= off > s.distribution_threshold * self.l0
+        return surface
+
     def source(self, n_star):
         """Right side of eq 41 times -tau^2: rho0 - Rho* with Rho* = rho0 n*/n0, relaxed by gamma."""
         return self.case.solver.relaxation * self.rho0 * (n_star - self.n0) / self.n0
+
+    def real_pressure(self, pos, dv, dt, x0):
+        """The next pressure P[n+1] (seed sections 25-26) at the new positions U[n+1].
+
+        P[n+1] makes (V[n+1] - V[n])/tau = nu lap V[n] - (1/rho0) grad_{U[n+1]} P[n+1] + g hold,
+        i.e. grad_{U[n+1]} P[n+1] = -(rho0/tau) V'. Taking the divergence at U[n+1] as the seed
+        does for P* (eqs 31-32): -tau lap P[n+1] = rho0 div V', with P[n+1] = 0 on the free surface
+        of U[n+1]; the same Laplacian model (eq 18) and matrix as eq 41.
+        """
+        ptr, idx = self._neighbors(pos)
+        t = _time.perf_counter()
+        n_new = op.number_density(pos, ptr, idx, self.re_n, self.period)
+        div = op.divergence(pos, dv, ptr, idx, self.re_g, self.grad_coef, self._carries_pressure,
+                            self._carries_pressure, self.period)
+        self.timers["operators"] += _time.perf_counter() - t
+        # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
+        return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
 
     def correction(self, pos, p, dt):
         """Velocity modifier V' = -(tau/rho0) <grad P>_{U*} (eqs 26, 31, gradient model eq 19)."""
@@ -125,17 +160,21 @@ class MPSSimulation(ParticleSimulation):
         ptr, idx = self._neighbors(pos)
         n_star = op.number_density(pos, ptr, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
-        p, surface = self.pressure_equation(pos, dt, n_star, self.pressure)
+        p, surface = self.pressure_equation(pos, dt, n_star, self.pressure)  # warm start: last P
         dv = self.correction(pos, p, dt)
         f = self.fluid
+        dv[~f] = 0.0
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
         self.walls.apply(pos, vel, f)
         self.pos, self.vel = pos, vel
-        self.pressure = p
         self.pressure_temporal = p
         self.number_density = n_star
         self.free_surface = surface
+        if s.real_pressure:
+            self.pressure, self.free_surface = self.real_pressure(pos, dv, dt, self.pressure)
+        else:
+            self.pressure = p
         self.time += dt
         self.step_count += 1
         self.note_courant(dt)
@@ -152,6 +191,10 @@ class MPSSimulation(ParticleSimulation):
     def summary(self):
         it = self.stats["ppe_iterations"] or [0]
         out = super().summary()
+        rp = self.stats.get("real_pressure_iterations")
+        if rp:
+            out["real_pressure_iterations_mean"] = float(np.mean(rp))
+            out["real_pressure_iterations_max"] = int(np.max(rp))
         out.update({
             "ppe_iterations_mean": float(np.mean(it)),
             "ppe_iterations_max": int(np.max(it)),
