@@ -89,6 +89,10 @@ class Solver(_Section):
     surface_detection: Literal["number_density", "distribution"] = "number_density"
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
+    # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"
+    # (Tanaka & Masunaga 2010: velocity divergence of V* plus mixed_relaxation times the density error)
+    source: Literal["number_density", "mixed"] = "number_density"
+    mixed_relaxation: float = Field(default=0.01, ge=0, le=1.0)
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)

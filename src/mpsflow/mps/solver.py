@@ -65,9 +65,9 @@ class MPSSimulation(ParticleSimulation):
         self.timers["operators"] += _time.perf_counter() - t
         return pos, vel
 
-    def pressure_equation(self, pos, dt, n_star, x0):
-        """Assemble and solve eq 41 at the positions ``pos``; returns P* (all particles)."""
-        return self.solve_poisson(pos, dt, n_star, self.source(n_star), x0, "ppe_iterations")
+    def pressure_equation(self, pos, vel, dt, n_star, x0):
+        """Assemble and solve eq 41 at the temporary positions U*; returns P* (all particles)."""
+        return self.solve_poisson(pos, dt, n_star, self.source(pos, vel, dt, n_star), x0, "ppe_iterations")
 
     def solve_poisson(self, pos, dt, n_star, rhs, x0, counter):
         """Solve tau^2 (2d/(lambda n0)) sum_j w_ij (P_i - P_j) + alpha rho0 P_i = rhs_i (eq 41's
@@ -116,9 +116,23 @@ class MPSSimulation(ParticleSimulation):
             surface &= off > s.distribution_threshold * self.l0
         return surface
 
-    def source(self, n_star):
-        """Right side of eq 41 times -tau^2: rho0 - Rho* with Rho* = rho0 n*/n0, relaxed by gamma."""
-        return self.case.solver.relaxation * self.rho0 * (n_star - self.n0) / self.n0
+    def source(self, pos, vel, dt, n_star):
+        """Right side of eq 41 times -tau^2, i.e. Rho* - rho0 (seed eq 41: lap P* = (rho0 - Rho*)/tau^2).
+
+        "number_density": Rho* = rho0 n*/n0 relaxed by gamma (Koshizuka & Oka 1996).
+        "mixed" (Tanaka & Masunaga 2010): Rho* from the continuity equation (eq 36),
+        Rho* - rho0 = -tau rho0 div V*, plus mixed_relaxation times rho0 (n* - n0)/n0 so that
+        the density error does not drift.
+        """
+        s = self.case.solver
+        err = self.rho0 * (n_star - self.n0) / self.n0
+        if s.source == "number_density":
+            return s.relaxation * err
+        v = vel.copy()
+        v[~self.fluid] = 0.0
+        div = op.divergence(pos, v, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
+                            self._carries_pressure, self._carries_pressure, self.period)
+        return -dt * self.rho0 * div + s.mixed_relaxation * err
 
     def real_pressure(self, pos, dv, dt, x0):
         """The next pressure P[n+1] (seed sections 25-26) at the new positions U[n+1].
@@ -160,7 +174,7 @@ class MPSSimulation(ParticleSimulation):
         ptr, idx = self._neighbors(pos)
         n_star = op.number_density(pos, ptr, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
-        p, surface = self.pressure_equation(pos, dt, n_star, self.pressure)  # warm start: last P
+        p, surface = self.pressure_equation(pos, vel, dt, n_star, self.pressure)  # warm start: last P
         dv = self.correction(pos, p, dt)
         f = self.fluid
         dv[~f] = 0.0
