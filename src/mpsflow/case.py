@@ -50,6 +50,9 @@ class Tank(_Section):
     min: Vec
     max: Vec
     open_top: bool = True
+    # open top: particles may fly up to this many tank heights above the tank before the
+    # run is stopped as "left the domain"
+    headroom: float = Field(default=4.0, gt=0, le=100.0)
     wall_layers: int = Field(default=2, ge=1, le=6)
     dummy_layers: int = Field(default=2, ge=0, le=6)
 

@@ -98,12 +98,13 @@ def build_particles(case) -> ParticleSet:
 
 
 def domain_bounds(case) -> tuple[np.ndarray, np.ndarray]:
-    """The box every particle must stay in: the tank with its wall layers (open top: + tank height)."""
+    """The box every particle must stay in: the tank with its wall layers (open top: plus
+    ``tank.headroom`` tank heights above it)."""
     l0 = case.particles.spacing
     t = case.tank
     layers = t.wall_layers + t.dummy_layers
     lo = np.asarray(t.min, float) - layers * l0
     hi = np.asarray(t.max, float) + layers * l0
     if t.open_top:
-        hi[-1] = t.max[-1] + (t.max[-1] - t.min[-1])
+        hi[-1] = t.max[-1] + t.headroom * (t.max[-1] - t.min[-1])
     return lo, hi
