@@ -6,6 +6,7 @@ Built-in cases live in ``mpsflow/cases/*.toml``.
 """
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
 from importlib import resources
@@ -224,10 +225,6 @@ def apply_override(data: dict, key: str, value: Any) -> None:
         node[last] = value
 
 
-def _loc(loc: tuple) -> str:
-    return ".".join(str(x) for x in loc if not (isinstance(x, str) and x in ("float", "literal['auto']", "function-after[_positive_dt(), float]")))
-
-
 def _lookup(data: Any, loc: tuple) -> Any:
     node = data
     for part in loc:
@@ -260,9 +257,6 @@ def load_case(source: str | Path | dict, overrides: list[str] | dict | None = No
     Raises :class:`CaseError` with a one-line message on any problem.
     """
     if isinstance(source, dict):
-        data = source
-        import copy
-
         data = copy.deepcopy(source)
     else:
         s = str(source)
