@@ -41,17 +41,22 @@ def test_hydrostatic_mean_bottom_pressure(hydrostatic):
     _conserved(res, case)
 
 
-def test_hydrostatic_profile_follows_rho_g_depth(hydrostatic):
+def test_hydrostatic_pressure_grows_as_rho_g_depth(hydrostatic):
+    """Time-averaged probes at mid-depth and at the bottom: p = rho g (H - y).
+
+    Standard MPS pressure oscillates from step to step (a snapshot's profile is not
+    meaningful), so the probes are averaged over the settled period."""
     case, res = hydrostatic
-    f = res.kind == 0
-    y, p = res.pos[f, 1], res.pressure[f]
     rho, g, H = case.fluid.density, 9.81, 0.5
-    # least-squares line p = a (y0 - y) through the fluid particles: slope rho g, surface near H
-    A = np.column_stack([-y, np.ones_like(y)])
-    (a, c), *_ = np.linalg.lstsq(A, p, rcond=None)
-    print(f"\nhydrostatic_2d pressure slope {a / (rho * g):.3f} rho g, zero at y = {c / a:.4f} m")
-    assert abs(a / (rho * g) - 1.0) <= 0.15
-    assert abs(c / a - H) <= 0.1 * H
+    t = res.probes["time"]
+    s = t >= 0.5
+    bottom = res.probes["bottom"][s].mean()
+    mid = res.probes["mid_depth"][s].mean()
+    slope = (bottom - mid) / (rho * g * 0.25)
+    print(f"\nhydrostatic_2d: mid-depth {mid / (rho * g * H):.4f} rho g H (0.5 expected), "
+          f"slope between probes {slope:.3f} rho g")
+    assert abs(mid / (rho * g * (H - 0.25)) - 1.0) <= 0.10
+    assert abs(slope - 1.0) <= 0.10
 
 
 def _front(spacing, end=0.27):
