@@ -9,7 +9,8 @@ import pytest
 
 from mpsflow.shell.config import ShellSection
 
-VALIDATION = Path("/work/shared/validation")
+# shared/validation sits beside the repository (CI lays a copy there)
+VALIDATION = Path(__file__).resolve().parents[3] / "shared" / "validation"
 
 
 def make_case(shell: dict, gravity=(0.0, 0.0, -9.81), end=1.0, dt="auto", interval=0.05, probes=(), dim=3):
