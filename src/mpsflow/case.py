@@ -104,6 +104,9 @@ class Solver(_Section):
     # seed sections 25-26: report the pressure P[n+1] that satisfies the time-discrete N-S
     # equation at the new positions U[n+1], instead of the temporary P* (eq 41)
     real_pressure: bool = False
+    # "divergence": -tau lap P = rho0 div V' (the seed's eqs 31-32 applied at U[n+1]);
+    # "least_squares": P minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 (plain eq 19 gradient)
+    real_pressure_form: Literal["divergence", "least_squares"] = "divergence"
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0)
     preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg"] = "mic"  # see docs/performance.md

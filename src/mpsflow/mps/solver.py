@@ -148,8 +148,42 @@ class MPSSimulation(ParticleSimulation):
         div = op.divergence(pos, dv, ptr, idx, self.re_g, self.grad_coef, self._carries_pressure,
                             self._carries_pressure, self.period)
         self.timers["operators"] += _time.perf_counter() - t
+        if self.case.solver.real_pressure_form == "least_squares":
+            return self.real_pressure_least_squares(pos, dv, dt, n_new, x0)
         # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
         return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
+
+    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref):
+        """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
+        U[n+1] (plain eq 19 gradient), P = 0 on the free surface. Components the fluid rows do not
+        determine (deep wall particles) are held near ``p_ref`` by a small Tikhonov term."""
+        import scipy.sparse as sp
+        from scipy.sparse.linalg import lsqr
+
+        s = self.case.solver
+        t = _time.perf_counter()
+        surface = self.detect_surface(pos, n_new)
+        unknown_mask = self._carries_pressure & ~surface
+        unknown = np.full(self.n, -1, np.int64)
+        m = int(unknown_mask.sum())
+        unknown[unknown_mask] = np.arange(m)
+        rows_of = np.full(self.n, -1, np.int64)
+        rows_of[self.fluid] = np.arange(int(self.fluid.sum()))
+        r, c, v = op.gradient_matrix_coo(pos, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
+                                         rows_of, unknown, self._carries_pressure, self.period)
+        G = sp.csr_matrix((v, (r, c)), shape=(self.dim * int(self.fluid.sum()), m))
+        x_ref = p_ref[unknown_mask]
+        target = -(self.rho0 / dt) * dv[self.fluid].ravel()
+        scale = float(np.sqrt(G.multiply(G).sum() / max(m, 1)))
+        sol = lsqr(G, target - G @ x_ref, damp=1e-3 * scale, atol=s.tolerance, btol=s.tolerance,
+                   iter_lim=s.max_iterations)
+        self.stats.setdefault("real_pressure_iterations", []).append(int(sol[2]))
+        p = np.zeros(self.n)
+        p[unknown_mask] = x_ref + sol[0]
+        if s.clamp_negative_pressure:
+            p[p < 0] = 0.0
+        self.timers["ppe_solve"] += _time.perf_counter() - t
+        return p, surface
 
     def correction(self, pos, p, dt):
         """Velocity modifier V' = -(tau/rho0) <grad P>_{U*} (eqs 26, 31, gradient model eq 19)."""
