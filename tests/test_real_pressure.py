@@ -1,0 +1,25 @@
+"""Real pressure P[n+1] (seed sections 25-26), least-squares form: on still water it must be
+the hydrostatic rho g (H - y), like P*."""
+import numpy as np
+
+import mpsflow
+from mpsflow.runner import make_simulation
+
+
+def test_least_squares_real_pressure_is_hydrostatic():
+    case = mpsflow.load_case("hydrostatic_2d", ["solver.real_pressure=true", "solver.real_pressure_form=least_squares",
+                                                "particles.spacing=0.02"])
+    sim = make_simulation(case)
+    for _ in range(200):
+        sim.step(1e-3)
+    f = sim.fluid
+    y = sim.pos[f, 1]
+    A = np.column_stack([-y, np.ones_like(y)])
+    rho_g, H = 1000.0 * 9.81, 0.5
+    (a, c), *_ = np.linalg.lstsq(A, sim.pressure[f], rcond=None)
+    resid = np.std(sim.pressure[f] - (c - a * y)) / (rho_g * H)
+    print(f"\nP[n+1] (least squares): slope {a / rho_g:.4f} rho g, zero at {c / a:.4f} m, scatter {100 * resid:.2f}%")
+    assert abs(a / rho_g - 1.0) < 0.02
+    assert abs(c / a - H) < 0.02
+    assert resid < 0.03
+    assert not np.allclose(sim.pressure, sim.pressure_temporal)  # it is a different field from P*
