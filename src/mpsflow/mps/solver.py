@@ -76,10 +76,7 @@ class MPSSimulation(ParticleSimulation):
         s = self.case.solver
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_star)
-        unknown_mask = self._carries_pressure & ~surface
-        unknown = np.full(self.n, -1, np.int64)
-        m = int(unknown_mask.sum())
-        unknown[unknown_mask] = np.arange(m)
+        unknown_mask, unknown, m = self.number_unknowns(surface)
         ptr, idx = self.nlist.ptr, self.nlist.idx
         coef = dt * dt * self.lap_coef
         A, diag_pos, anchored = assemble_ppe(pos, ptr, idx, self.re_l, unknown, surface, self.period,
@@ -115,6 +112,15 @@ class MPSSimulation(ParticleSimulation):
                                      self.period)
             surface &= off > s.distribution_threshold * self.l0
         return surface
+
+    def number_unknowns(self, surface):
+        """Pressure unknowns: fluid and wall particles off the free surface, numbered in particle
+        order. Returns (mask, number per particle or -1, count)."""
+        mask = self._carries_pressure & ~surface
+        unknown = np.full(self.n, -1, np.int64)
+        m = int(mask.sum())
+        unknown[mask] = np.arange(m)
+        return mask, unknown, m
 
     def source(self, pos, vel, dt, n_star):
         """Right side of eq 41 times -tau^2, i.e. Rho* - rho0 (seed eq 41: lap P* = (rho0 - Rho*)/tau^2).
@@ -163,10 +169,7 @@ class MPSSimulation(ParticleSimulation):
         s = self.case.solver
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_new)
-        unknown_mask = self._carries_pressure & ~surface
-        unknown = np.full(self.n, -1, np.int64)
-        m = int(unknown_mask.sum())
-        unknown[unknown_mask] = np.arange(m)
+        unknown_mask, unknown, m = self.number_unknowns(surface)
         rows_of = np.full(self.n, -1, np.int64)
         rows_of[self.fluid] = np.arange(int(self.fluid.sum()))
         r, c, v = op.gradient_matrix_coo(pos, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
