@@ -10,7 +10,8 @@ import pytest
 from mpsflow.shell.config import ShellSection
 
 # shared/validation sits beside the repository (CI lays a copy there)
-VALIDATION = Path(__file__).resolve().parents[3] / "shared" / "validation"
+_CANDIDATES = [Path(__file__).resolve().parents[3] / "shared" / "validation", Path("/work/shared/validation")]
+VALIDATION = next((p for p in _CANDIDATES if p.is_dir()), _CANDIDATES[0])
 
 
 def make_case(shell: dict, gravity=(0.0, 0.0, -9.81), end=1.0, dt="auto", interval=0.05, probes=(), dim=3):
