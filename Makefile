@@ -22,7 +22,8 @@ validate: $(STAMP)
 	$(BIN)/python -m mpsflow.validate
 
 bench: $(STAMP)
-	$(BIN)/python benchmarks/bench.py --quick
+	$(BIN)/python benchmarks/bench_ppe.py --quick
+	$(BIN)/python benchmarks/bench_shell.py --quick
 
 clean:
 	rm -rf runs
