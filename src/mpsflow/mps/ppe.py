@@ -149,6 +149,19 @@ def anchor_floating_clusters(A, diag_pos, anchored, key, anchor_value) -> int:
 
 
 @nb.njit(cache=True)
+def _matvec_dot(indptr, indices, data, p, q):
+    """q = A p (CSR) and return p . q, fused in one pass (fixed summation order)."""
+    pq = 0.0
+    for i in range(q.shape[0]):
+        s = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            s += data[k] * p[indices[k]]
+        q[i] = s
+        pq += p[i] * s
+    return pq
+
+
+@nb.njit(cache=True)
 def _dot(a, b):
     s = 0.0
     for i in range(a.shape[0]):
@@ -193,13 +206,7 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     res = np.sqrt(rr) / bnorm
     it = 0
     while res > rtol and it < maxiter:
-        pq = 0.0
-        for i in range(m):
-            s = 0.0
-            for k in range(indptr[i], indptr[i + 1]):
-                s += data[k] * p[indices[k]]
-            q[i] = s
-            pq += p[i] * s
+        pq = _matvec_dot(indptr, indices, data, p, q)
         alpha = rz / pq
         rr = 0.0
         rz_new = 0.0
@@ -519,13 +526,7 @@ def pcg_ic(indptr, indices, data, lptr, lidx, lval, inv_diag, uptr, uidx, uval, 
         p[i] = z[i]
     it = 0
     while it < maxiter:
-        pq = 0.0
-        for i in range(m):
-            s = 0.0
-            for k in range(indptr[i], indptr[i + 1]):
-                s += data[k] * p[indices[k]]
-            q[i] = s
-            pq += p[i] * s
+        pq = _matvec_dot(indptr, indices, data, p, q)
         alpha = rz / pq
         rr = 0.0
         for i in range(m):
