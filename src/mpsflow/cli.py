@@ -1,4 +1,9 @@
-"""Command line: ``mpsflow cases`` and ``mpsflow run CASE [--out DIR] [--set KEY=VALUE ...] [--force]``."""
+"""Command line: ``mpsflow cases`` and
+``mpsflow run CASE [--out DIR] [--set KEY=VALUE ...] [--force]`` / ``mpsflow run [CASE] --resume DIR``.
+
+Exit codes: 0 done, 2 bad input (case, output folder, checkpoint), 3 the simulation went
+wrong, 130 / 143 stopped by SIGINT / SIGTERM (after a checkpoint). Errors are one line.
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,27 +12,41 @@ import sys
 from .errors import CaseError, SimulationError
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (exit 2), like every other error of the command line."""
+
+    def error(self, message):
+        self.exit(2, f"mpsflow: error: {_one_line(message)} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mpsflow", description="Particle-method simulator (MPS, thin shells).")
+    p = _Parser(prog="mpsflow", description="Particle-method simulator (MPS, thin shells).")
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("cases", help="list the built-in cases")
     r = sub.add_parser("run", help="run a case (built-in name or .toml file)")
-    r.add_argument("case", help="built-in case name or path to a .toml case file")
+    r.add_argument("case", nargs="?", default=None,
+                   help="built-in case name or path to a .toml case file (optional with --resume)")
     r.add_argument("--out", help="output folder (default runs/<case name>)")
     r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a case key by its dotted path, e.g. --set time.end=0.5 (repeatable)")
     r.add_argument("--force", action="store_true", help="overwrite a non-empty output folder")
+    r.add_argument("--resume", metavar="DIR",
+                   help="continue the run in DIR from its checkpoint.h5 (the case is DIR/case.toml)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
+def _one_line(msg) -> str:
+    """An error message as exactly one line (case keys may hold newlines)."""
+    text = str(msg).replace("\r", "\\r").replace("\n", "\\n")
+    return text or "(no message)"
 
 
 def main(argv=None) -> int:
     parser = _parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as e:  # argparse already printed its one-line usage error
+    except SystemExit as e:  # argparse printed its one-line usage error (or the help: code 0)
         return 2 if e.code else 0
     try:
         if args.command == "cases":
@@ -36,21 +55,35 @@ def main(argv=None) -> int:
             for name, desc in list_cases():
                 print(f"{name:24s} {desc}")
             return 0
-        from .case import load_case
-        from .runner import run
+        from .runner import RunInterrupted, load_input, resume, run
 
-        case = load_case(args.case, args.overrides)
-        out = args.out or f"runs/{case.case.name}"
-        result = run(case, out, force=args.force, progress=False if args.quiet else None)
+        progress = False if args.quiet else None
+        try:
+            if args.resume is not None:
+                if args.force:
+                    raise CaseError("--force and --resume exclude each other")
+                if args.out is not None and args.out != args.resume:
+                    raise CaseError(f"--out {args.out!r} and --resume {args.resume!r}: a run resumes in its own folder")
+                out = args.resume
+                result = resume(out, args.case, args.overrides, progress=progress)
+            else:
+                if args.case is None:
+                    raise CaseError("mpsflow run: a CASE (built-in name or .toml file) is needed, or --resume DIR")
+                case = load_input(args.case, args.overrides)
+                out = args.out or f"runs/{case.case.name}"
+                result = run(case, out, force=args.force, progress=progress)
+        except RunInterrupted as e:
+            print(f"mpsflow: {_one_line(e)}", file=sys.stderr)
+            return e.exit_code
         s = result.summary
-        print(f"{case.case.name}: {s['steps']} steps, {s['simulated_time']:.4g} s simulated in "
+        print(f"{result.case.case.name}: {s['steps']} steps, {s['simulated_time']:.4g} s simulated in "
               f"{s['wall_seconds']:.1f} s ({s['particle_steps_per_s']:.3g} particle-steps/s) -> {out}")
         return 0
     except CaseError as e:
-        print(f"mpsflow: error: {e}", file=sys.stderr)
+        print(f"mpsflow: error: {_one_line(e)}", file=sys.stderr)
         return 2
     except SimulationError as e:
-        print(f"mpsflow: simulation stopped: {e}", file=sys.stderr)
+        print(f"mpsflow: simulation stopped: {_one_line(e)}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
         print("mpsflow: interrupted", file=sys.stderr)

@@ -38,7 +38,7 @@ def _row_counts(pos, ptr, idx, re, unknown, period):
             for a in range(dim):
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
-            if r2 < re * re:
+            if 0.0 < r2 < re * re:  # as _fill: w(0) = 0, a coincident pair has no entry
                 c += 1
         cnt[i] = c
     return cnt
