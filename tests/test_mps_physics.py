@@ -26,9 +26,6 @@ def hydrostatic():
     return case, mpsflow.run(case)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "standard MPS (K&O source, min-pressure gradient) measured 1.024-1.027 rho g H with 21-22% noise "
-    "on 2026-12-12; the 2% target waits for the real-pressure/source work (issues 2 and 3)"))
 def test_hydrostatic_mean_bottom_pressure(hydrostatic):
     case, res = hydrostatic
     rho, g, H = case.fluid.density, 9.81, 0.5
@@ -36,8 +33,10 @@ def test_hydrostatic_mean_bottom_pressure(hydrostatic):
     p = res.probes["bottom"] / (rho * g * H)
     settled = t >= 0.5
     mean, std = p[settled].mean(), p[settled].std()
-    print(f"\nhydrostatic_2d (l0 = 0.01, standard MPS): bottom p mean {mean:.4f} rho g H, std {100 * std:.2f}%")
+    print(f"\nhydrostatic_2d (l0 = 0.01, default scheme): bottom p mean {mean:.4f} rho g H, std {100 * std:.2f}%")
     assert abs(mean - 1.0) <= 0.02
+    # the reference C++ code (MPS-Basic) measured 5.6% on this kind of machine
+    assert std <= 0.056
     _conserved(res, case)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -28,12 +29,15 @@ class CaseInfo(_Section):
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$")
     dim: Literal[2, 3]
     description: str = ""
-    validation: Literal["none", "martin_moyce", "hydrostatic"] = "none"
+    validation: Literal["none", "martin_moyce", "hydrostatic", "lobovsky", "taylor_green"] = "none"
 
 
 class Particles(_Section):
     spacing: float = Field(gt=0, allow_inf_nan=False)
     max_count: int = Field(default=5_000_000, gt=0)
+    # refuse a case whose estimated memory (see estimate_memory_bytes) is above this many GB;
+    # not set: 80% of this machine's physical memory
+    max_memory_gb: float | None = Field(default=None, gt=0, allow_inf_nan=False)
 
 
 class Block(_Section):
@@ -45,6 +49,10 @@ class Fluid(_Section):
     density: float = Field(default=1000.0, gt=0, allow_inf_nan=False)
     viscosity: float = Field(default=1.0e-6, ge=0, allow_inf_nan=False)  # kinematic, m^2/s
     block: list[Block] = Field(default_factory=list)
+    # initial velocity of the fluid: at rest, or the 2D Taylor-Green vortex
+    # u = -U cos(2 pi x/L) sin(2 pi y/L), v = U sin(2 pi x/L) cos(2 pi y/L), L the tank's width
+    initial_velocity: Literal["rest", "taylor_green"] = "rest"
+    initial_speed: float = Field(default=1.0, gt=0, allow_inf_nan=False)  # U
 
 
 class Tank(_Section):
@@ -54,6 +62,8 @@ class Tank(_Section):
     # open top: particles may fly up to this many tank heights above the tank before the
     # run is stopped as "left the domain"
     headroom: float = Field(default=4.0, gt=0, le=100.0)
+    # periodic axes (one flag per axis): no walls across them, particles wrap around
+    periodic: list[bool] | None = None
     wall_layers: int = Field(default=2, ge=1, le=6)
     dummy_layers: int = Field(default=2, ge=0, le=6)
 
@@ -81,8 +91,36 @@ class Time(_Section):
         return v
 
 
+class SPH(_Section):
+    """Weakly-compressible SPH (solver.method = "wcsph"); defaults justified in docs/mps-vs-sph.md."""
+    kernel: Literal["wendland_c2", "cubic_spline"] = "wendland_c2"
+    smoothing_ratio: float = Field(default=1.5, ge=1.0, le=2.5)  # h / l0; kernel support 2h
+    # c0: "auto" = max_speed / mach; max_speed "auto" = sqrt(2 g H), H the fluid's height
+    sound_speed: Union[Literal["auto"], float] = "auto"
+    max_speed: Union[Literal["auto"], float] = "auto"
+    mach: float = Field(default=0.1, gt=0, le=0.1)
+    gamma: float = Field(default=7.0, ge=1.0, le=10.0)  # Tait exponent
+    # delta-SPH density diffusion: "fourtakas" (Fourtakas et al. 2019, hydrostatic part removed),
+    # "molteni" (Molteni & Colagrossi 2009) or "none"; delta its coefficient
+    density_diffusion: Literal["fourtakas", "molteni", "none"] = "fourtakas"
+    delta: float = Field(default=0.1, ge=0, le=1.0)
+    artificial_viscosity: float = Field(default=0.02, ge=0, le=1.0)  # Monaghan alpha (0: off)
+    wall: Literal["no_slip", "free_slip"] = "no_slip"  # Adami, Hu & Adams 2012 walls
+    cfl_acoustic: float = Field(default=0.25, gt=0, le=0.5)  # dt <= cfl h / c0
+    cfl_force: float = Field(default=0.25, gt=0, le=0.5)  # dt <= cfl sqrt(h / |a|)
+    cfl_viscous: float = Field(default=0.125, gt=0, le=0.5)  # dt <= cfl h^2 / nu
+
+    @field_validator("sound_speed", "max_speed")
+    @classmethod
+    def _auto_or_positive(cls, v):
+        if isinstance(v, float) and not (v > 0 and math.isfinite(v)):
+            raise ValueError("must be 'auto' or a positive number")
+        return v
+
+
 class Solver(_Section):
-    method: Literal["mps", "shell"] = "mps"
+    method: Literal["mps", "shell", "wcsph"] = "mps"
+    sph: SPH = Field(default_factory=SPH)
     # MPS model constants (Koshizuka & Oka 1996 defaults), radii in units of l0
     re_number_density: float = Field(default=2.1, gt=1.0, le=5.0)
     re_gradient: float = Field(default=2.1, gt=1.0, le=5.0)
@@ -95,8 +133,15 @@ class Solver(_Section):
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
     # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"
     # (Tanaka & Masunaga 2010: velocity divergence of V* plus mixed_relaxation times the density error)
-    source: Literal["number_density", "mixed"] = "number_density"
+    # "deformation" (seed eq 28): Rho* = rho0 / det(dU*/dU[n]) from a least-squares fit, plus the
+    # same mixed_relaxation drift term
+    source: Literal["number_density", "mixed", "deformation"] = "number_density"
     mixed_relaxation: float = Field(default=0.01, ge=0, le=1.0)
+    # particle shifting coefficient A (dr = -A l0^2 grad n / n0 each step, Lind et al. 2012 in
+    # number-density form; 0 = off). Not in the seed: measured on hydrostatic_2d it cuts the bottom
+    # pressure noise from 22% to 3-4% of rho g H and the mean error from 3% to < 1%, and moves the
+    # dam-break front by < 0.3% (docs/pressure-study.md)
+    shifting: float = Field(default=0.02, ge=0, le=1.0)
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)
@@ -108,7 +153,7 @@ class Solver(_Section):
     # "least_squares": P minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 (plain eq 19 gradient)
     real_pressure_form: Literal["divergence", "least_squares"] = "divergence"
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
-    max_iterations: int = Field(default=5000, gt=0)
+    max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
     preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg"] = "mic"  # see docs/performance.md
     neighbor_skin: float = Field(default=0.4, ge=0, le=2.0)  # Verlet skin, in l0
 
@@ -119,6 +164,11 @@ class Output(_Section):
     animation: bool = True
     plot: bool = True
     progress: bool = True
+    # checkpoint.h5 (README "Checkpoints, resume, ..."): every this many seconds of wall time (0: never
+    # periodically) and every this many seconds of simulated time (0: off); always at the
+    # start, at the end, on SIGINT/SIGTERM
+    checkpoint_interval: float = Field(default=600.0, ge=0, allow_inf_nan=False)
+    checkpoint_sim_interval: float = Field(default=0.0, ge=0, allow_inf_nan=False)
 
 
 class Probe(_Section):
@@ -154,7 +204,7 @@ class Case(_Section):
         return d
 
 
-FLUID_PROBES = ("pressure", "height", "front")
+FLUID_PROBES = ("pressure", "height", "front", "max_speed", "kinetic_energy")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -209,6 +259,8 @@ def apply_override(data: dict, key: str, value: Any) -> None:
     parts = key.split(".")
     node: Any = data
     for i, part in enumerate(parts[:-1]):
+        if not isinstance(node, (dict, list)):
+            raise CaseError(f"--set {key}: '{'.'.join(parts[:i])}' is not a table")
         if isinstance(node, list):
             if not part.isdigit() or int(part) >= len(node):
                 raise CaseError(f"--set {key}: no item {part!r} in '{'.'.join(parts[:i])}'")
@@ -220,6 +272,8 @@ def apply_override(data: dict, key: str, value: Any) -> None:
             raise CaseError(f"--set {key}: '{'.'.join(parts[: i + 1])}' is not a table")
         node = node[part]
     last = parts[-1]
+    if not isinstance(node, (dict, list)):
+        raise CaseError(f"--set {key}: '{'.'.join(parts[:-1])}' is not a table")
     if isinstance(node, list):
         if not last.isdigit() or int(last) >= len(node):
             raise CaseError(f"--set {key}: no item {last!r}")
@@ -330,6 +384,16 @@ def _check_geometry(case: Case) -> None:
     l0 = case.particles.spacing
     tank = case.tank
     _box("tank", tank.min, tank.max, dim)
+    if tank.periodic is not None:
+        if len(tank.periodic) != dim:
+            raise CaseError(f"case key 'tank.periodic' = {tank.periodic!r}: needs {dim} flags (one per axis)")
+        cut = max(case.solver.re_number_density, case.solver.re_gradient, case.solver.re_laplacian) * l0
+        for a, per in enumerate(tank.periodic):
+            if per and tank.max[a] - tank.min[a] < 2.5 * (cut + case.solver.neighbor_skin * l0):
+                raise CaseError(f"case key 'tank.periodic' = {tank.periodic!r}: axis {a} is shorter than 2.5 "
+                                "neighbour cut-off radii")
+    if case.fluid.initial_velocity == "taylor_green" and dim != 2:
+        raise CaseError("case key 'fluid.initial_velocity' = 'taylor_green': a 2D field (case.dim = 2)")
     if not case.fluid.block:
         raise CaseError("case key 'fluid.block' = []: at least one fluid block is needed")
     tol = 1e-9 * max(1.0, *[abs(x) for x in tank.max])
@@ -349,13 +413,12 @@ def _check_geometry(case: Case) -> None:
     if count < 1:
         raise CaseError(f"case key 'particles.spacing' = {l0!r}: larger than the fluid blocks (no particle fits)")
     layers = tank.wall_layers + tank.dummy_layers
-    shell_count = math.prod((hi - lo) / l0 + 2 * layers for lo, hi in zip(tank.min, tank.max)) - math.prod(
-        (hi - lo) / l0 for lo, hi in zip(tank.min, tank.max))
+    # prod(n_a + 2 layers) - prod(n_a) as a sum of positive terms (no cancellation for huge tanks)
+    inner = [(hi - lo) / l0 for lo, hi in zip(tank.min, tank.max)]
+    shell_count = sum(2 * layers * math.prod(inner[:a]) * math.prod(n + 2 * layers for n in inner[a + 1:])
+                      for a in range(dim))
     total = count + shell_count
-    if total > case.particles.max_count:
-        raise CaseError(
-            f"case key 'particles.spacing' = {l0!r}: about {total:.3g} particles (~{total * 1.0e-6:.3g} GB), "
-            f"above particles.max_count = {case.particles.max_count}; raise it to run anyway")
+    _check_size(case, total)
     for i, p in enumerate(case.probe):
         if p.kind not in FLUID_PROBES:
             raise CaseError(f"case key 'probe.{i}.kind' = {p.kind!r}: one of {', '.join(FLUID_PROBES)}")
@@ -378,6 +441,48 @@ def _check_geometry(case: Case) -> None:
             continue
         if any(x < a - tol or x > b + tol for x, a, b in zip(pts, lo, hi)):
             raise CaseError(f"case key 'probe.{i}.at' = {p.at!r}: outside the domain {lo!r}..{hi!r}")
+
+
+# Measured peak resident memory per particle (MIC-preconditioned PPE, dam breaks; README
+# "Checkpoints, resume, interruption and limits"): 1.4 kB in 2D, 2.1 kB in 3D; the estimate
+# keeps a margin of ~1.5-2.
+MEMORY_BASE_BYTES = 0.3e9
+MEMORY_BYTES_PER_PARTICLE = {2: 2.0e3, 3: 4.0e3}
+
+
+def estimate_memory_bytes(particles: float, dim: int) -> float:
+    """Estimated peak memory of an MPS run with ``particles`` particles (all kinds)."""
+    return MEMORY_BASE_BYTES + particles * MEMORY_BYTES_PER_PARTICLE[dim]
+
+
+def memory_limit_bytes(max_memory_gb: float | None) -> tuple[float, str]:
+    """(limit in bytes, how it was chosen): particles.max_memory_gb, else 80% of physical memory."""
+    if max_memory_gb is not None:
+        return max_memory_gb * 1e9, f"particles.max_memory_gb = {max_memory_gb:g}"
+    try:
+        phys = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        phys = 16e9
+    return 0.8 * phys, f"80% of this machine's {phys / 1e9:.3g} GB"
+
+
+def _check_size(case: Case, total: float) -> None:
+    """Refuse, before anything is allocated, a case above particles.max_count or the memory limit."""
+    l0 = case.particles.spacing
+    if not math.isfinite(total):  # a tank so large (or a spacing so small) that the count overflows
+        raise CaseError(f"case key 'particles.spacing' = {l0!r}: more than 1e308 particles for the tank "
+                        f"{case.tank.min!r}..{case.tank.max!r}, above particles.max_count = {case.particles.max_count}")
+    if total > case.particles.max_count:
+        raise CaseError(
+            f"case key 'particles.spacing' = {l0!r}: about {total:.3g} particles in the tank "
+            f"{case.tank.min!r}..{case.tank.max!r} (~{estimate_memory_bytes(total, case.dim) / 1e9:.3g} GB), "
+            f"above particles.max_count = {case.particles.max_count}; raise it to run anyway")
+    need = estimate_memory_bytes(total, case.dim)
+    limit, why = memory_limit_bytes(case.particles.max_memory_gb)
+    if need > limit:
+        raise CaseError(
+            f"case key 'particles.spacing' = {l0!r}: about {total:.3g} particles need ~{need / 1e9:.3g} GB "
+            f"of memory, above {limit / 1e9:.3g} GB ({why}); raise particles.max_memory_gb to run anyway")
 
 
 def dump_case(case: Case) -> str:

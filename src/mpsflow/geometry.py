@@ -45,20 +45,22 @@ def fluid_block(lo, hi, l0) -> np.ndarray:
     return _lattice(lo, _count(lo, hi, l0), l0)
 
 
-def tank_walls(lo, hi, l0, wall_layers: int, dummy_layers: int, open_top: bool):
-    """Wall and dummy particles around the box [lo, hi] (inner faces). Vertical axis = last."""
+def tank_walls(lo, hi, l0, wall_layers: int, dummy_layers: int, open_top: bool, periodic=None):
+    """Wall and dummy particles around the box [lo, hi] (inner faces). Vertical axis = last.
+    ``periodic`` axes get no walls (the box wraps around)."""
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
+    per = np.zeros(len(lo), bool) if periodic is None else np.asarray(periodic, bool)
     layers = wall_layers + dummy_layers
     n_in = _count(lo, hi, l0)
-    outer_lo = lo - layers * l0
-    n = n_in + 2 * layers
-    if open_top:
+    outer_lo = np.where(per, lo, lo - layers * l0)
+    n = np.where(per, n_in, n_in + 2 * layers)
+    if open_top and not per[-1]:
         n[-1] = n_in[-1] + layers
     pts = _lattice(outer_lo, n, l0)
     # layer index: how many lattice steps outside the inner box (Chebyshev distance)
-    below = (lo - pts) / l0
-    above = (pts - hi) / l0
+    below = np.where(per, 0.0, (lo - pts) / l0)
+    above = np.where(per, 0.0, (pts - hi) / l0)
     depth = np.maximum(np.maximum(below, above), 0.0).max(axis=1)  # 0 inside, 0.5, 1.5, ...
     outside = depth > 0
     pts, depth = pts[outside], depth[outside]
@@ -85,7 +87,7 @@ def build_particles(case) -> ParticleSet:
     fluid = [fluid_block(b.min, b.max, l0) for b in case.fluid.block]
     fl = np.concatenate(fluid) if fluid else np.zeros((0, case.dim))
     parts = [(fl, np.full(len(fl), FLUID, np.int8))]
-    parts.append(tank_walls(t.min, t.max, l0, t.wall_layers, t.dummy_layers, t.open_top))
+    parts.append(tank_walls(t.min, t.max, l0, t.wall_layers, t.dummy_layers, t.open_top, t.periodic))
     for ob in case.obstacle:
         parts.append(obstacle_box(ob.min, ob.max, l0, t.wall_layers, t.dummy_layers))
     pos = np.ascontiguousarray(np.concatenate([p for p, _ in parts]))
@@ -103,8 +105,34 @@ def domain_bounds(case) -> tuple[np.ndarray, np.ndarray]:
     l0 = case.particles.spacing
     t = case.tank
     layers = t.wall_layers + t.dummy_layers
-    lo = np.asarray(t.min, float) - layers * l0
-    hi = np.asarray(t.max, float) + layers * l0
-    if t.open_top:
+    per = periodic_axes(case)
+    lo = np.where(per, t.min, np.asarray(t.min, float) - layers * l0)
+    hi = np.where(per, t.max, np.asarray(t.max, float) + layers * l0)
+    if t.open_top and not per[-1]:
         hi[-1] = t.max[-1] + t.headroom * (t.max[-1] - t.min[-1])
     return lo, hi
+
+
+def periodic_axes(case) -> np.ndarray:
+    """One flag per axis: periodic (tank.periodic) or walled."""
+    p = case.tank.periodic
+    return np.zeros(case.dim, bool) if p is None else np.asarray(p, bool)
+
+
+def period_lengths(case) -> np.ndarray:
+    """Periodic length per axis (0 = not periodic)."""
+    t = case.tank
+    return np.where(periodic_axes(case), np.asarray(t.max, float) - np.asarray(t.min, float), 0.0)
+
+
+def initial_velocity(case, pos: np.ndarray) -> np.ndarray:
+    """The fluid's initial velocity field (fluid.initial_velocity) at ``pos``."""
+    v = np.zeros_like(pos)
+    if case.fluid.initial_velocity == "taylor_green":
+        U = case.fluid.initial_speed
+        L = case.tank.max[0] - case.tank.min[0]
+        k = 2 * np.pi / L
+        x, y = pos[:, 0] - case.tank.min[0], pos[:, 1] - case.tank.min[1]
+        v[:, 0] = -U * np.cos(k * x) * np.sin(k * y)
+        v[:, 1] = U * np.sin(k * x) * np.cos(k * y)
+    return v

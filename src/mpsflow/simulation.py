@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import SimulationError
-from .geometry import DUMMY, FLUID, WALL, build_particles, domain_bounds
+from .geometry import DUMMY, FLUID, WALL, build_particles, domain_bounds, initial_velocity, period_lengths
 from .mps.operators import weighted_average
 from .neighbors import NeighborList
 from .walls import BoxWalls
@@ -17,6 +17,8 @@ from .walls import BoxWalls
 
 class ParticleSimulation:
     output_name = "particles"
+    # blow-up guard: stop when a fluid particle moves more than this many spacings in one step
+    courant_limit = 1.0
 
     def __init__(self, case, cutoff: float, period=None):
         self.case = case
@@ -30,13 +32,14 @@ class ParticleSimulation:
         self.dummy = ps.kind == DUMMY
         self.ids = np.arange(len(ps.kind), dtype=np.int64)
         self.lo, self.hi = domain_bounds(case)
-        self.period = np.zeros(self.dim) if period is None else np.asarray(period, float)
+        self.period = period_lengths(case) if period is None else np.asarray(period, float)
         self.gravity = np.asarray(case.physics.gravity, float)
         self.rho0 = case.fluid.density
         self.nu = case.fluid.viscosity
         # time-varying state
         self.pos = ps.pos
         self.vel = np.zeros_like(ps.pos)
+        self.vel[self.fluid] = initial_velocity(case, ps.pos[self.fluid])
         self.pressure = np.zeros(len(ps.kind))
         self.time = 0.0
         self.step_count = 0
@@ -92,6 +95,10 @@ class ParticleSimulation:
                 near = np.all(np.abs(fp[:, :-1] - h) <= self.l0, axis=1) if self.dim == 2 else (
                     np.sqrt(((fp[:, :-1] - h) ** 2).sum(axis=1)) <= self.l0)
                 out[p.name] = float(fp[near, -1].max() + half) if near.any() else float(self.case.tank.min[-1])
+            elif p.kind == "max_speed":
+                out[p.name] = float(np.sqrt((self.vel[self.fluid] ** 2).sum(axis=1)).max())
+            elif p.kind == "kinetic_energy":  # per unit depth in 2D: sum m |v|^2 / 2, m = rho0 l0^d
+                out[p.name] = float(0.5 * self.rho0 * self.l0 ** self.dim * (self.vel[self.fluid] ** 2).sum())
             elif p.kind == "front":
                 ax = 0 if p.axis is None else p.axis
                 out[p.name] = float(fp[:, ax].max() + half)
@@ -124,6 +131,23 @@ class ParticleSimulation:
                 f"step {self.step_count}, t = {self.time:.6g} s: fluid particle {self.ids[i]} crossed a wall "
                 f"at {self.pos[i].tolist()}; hint: reduce time.courant or time.dt_max")
 
+    def check_courant(self, dt: float) -> None:
+        """Stop when the Courant number |v| dt / l0 of a fluid particle after the step is above
+        ``courant_limit`` (the step moved it further than the neighbour search and the collision
+        model can follow)."""
+        if not self.n_fluid0:
+            return
+        f = np.flatnonzero(self.fluid)
+        speed = np.sqrt((self.vel[f] ** 2).sum(axis=1))
+        k = int(np.argmax(speed))
+        c = float(speed[k]) * dt / self.l0
+        if c > self.courant_limit:
+            i = int(f[k])
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: Courant number {c:.3g} above the limit "
+                f"{self.courant_limit:g} at fluid particle {self.ids[i]} (position {self.pos[i].tolist()}, "
+                f"speed {speed[k]:.3g} m/s, dt = {dt:.3g} s); hint: reduce time.courant, time.dt_max or time.dt")
+
     def leaked(self) -> np.ndarray:
         """Fluid particles more than l0/2 beyond a tank wall's inner face or inside an obstacle."""
         t = self.case.tank
@@ -152,15 +176,32 @@ class ParticleSimulation:
             "id": self.ids.astype(np.int64),
         }
         data.update(self.extra_fields())
-        return {"points": self.pos, "point_data": data}
+        return {"points": self.wrapped_positions(), "point_data": data}
+
+    def wrapped_positions(self) -> np.ndarray:
+        """Positions with periodic axes wrapped into [tank.min, tank.max) (the state keeps them
+        unwrapped; every kernel uses minimum images)."""
+        if not (self.period > 0).any():
+            return self.pos
+        lo = np.asarray(self.case.tank.min, float)
+        per = np.where(self.period > 0, self.period, 1.0)
+        w = lo + np.mod(self.pos - lo, per)
+        return np.where(self.period > 0, w, self.pos)
 
     def movie_frame(self):
         """Fluid and wall particles in the vertical plane (x, vertical) and their pressure."""
         show = ~self.dummy
-        pts = self.pos[show]
+        pts = self.wrapped_positions()[show]
         if self.dim == 3:
             pts = pts[:, [0, 2]]
         return pts.copy(), self.pressure[show].copy(), self.kind[show].copy()
+
+    def movie_frame_from_frame(self, points: np.ndarray, point_data: dict):
+        """:meth:`movie_frame` of a frame read back from its VTU file (resume rebuilds the animation)."""
+        kind = np.asarray(point_data["kind"]).astype(self.kind.dtype)
+        show = kind != DUMMY
+        pts = np.asarray(points)[show][:, [0, 2] if self.dim == 3 else [0, 1]]
+        return pts.copy(), np.asarray(point_data["pressure"], np.float64)[show].copy(), kind[show].copy()
 
     def summary(self) -> dict:
         return {"max_courant": self.max_courant, "neighbor_builds": self.nlist.builds,

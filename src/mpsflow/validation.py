@@ -62,3 +62,42 @@ def front_errors(t, front, L, g=9.81, t_range=(0.5, 3.0), shifts=np.linspace(-0.
     vals = np.array([rms(s) for s in shifts])
     k = int(np.argmin(vals))
     return base, float(vals[k]), float(shifts[k])
+
+
+LOBOVSKY = "lobovsky2014_H300_event5_pressure.csv"
+
+
+def lobovsky_pressure() -> dict[str, np.ndarray]:
+    """Lobovsky et al. (2014), H = 0.3 m, one repetition: T = t sqrt(g/H), P1..P4 = p/(rho g H)."""
+    return read_csv(LOBOVSKY)
+
+
+def moving_average(t, p, window):
+    """Centred moving average of p(t) over ``window`` seconds (t need not be uniform)."""
+    t = np.asarray(t, float)
+    p = np.asarray(p, float)
+    c = np.concatenate([[0.0], np.cumsum(0.5 * (p[1:] + p[:-1]) * np.diff(t))])
+    lo = np.interp(t - window / 2, t, c)
+    hi = np.interp(t + window / 2, t, c)
+    span = np.minimum(t + window / 2, t[-1]) - np.maximum(t - window / 2, t[0])
+    return np.where(span > 0, (hi - lo) / np.where(span > 0, span, 1.0), p)
+
+
+def impact_metrics(T, p, t_scale, window=(3.0, 5.5), smooth_s=0.011):
+    """Wall-sensor figures of a dam-break pressure trace p/(rho g H) against T = t sqrt(g/H):
+    arrival (first T with p > 0.5), first peak (max over arrival..arrival+0.5), plateau mean and
+    noise (rms of p minus its ``smooth_s``-second moving average) over ``window`` in T, the noise
+    as a fraction of the plateau mean. ``t_scale`` = sqrt(H/g) converts T to seconds."""
+    T = np.asarray(T, float)
+    p = np.asarray(p, float)
+    ok = np.isfinite(p)
+    T, p = T[ok], p[ok]
+    above = np.flatnonzero(p > 0.5)
+    arrival = float(T[above[0]]) if above.size else math.nan
+    peak = float(p[(T >= arrival) & (T <= arrival + 0.5)].max()) if above.size else math.nan
+    sel = (T >= window[0]) & (T <= window[1])
+    smooth = moving_average(T * t_scale, p, smooth_s)
+    mean = float(p[sel].mean()) if sel.any() else math.nan
+    noise = float(np.sqrt(np.mean((p[sel] - smooth[sel]) ** 2))) if sel.any() else math.nan
+    return {"arrival_T": arrival, "first_peak": peak, "plateau_mean": mean, "noise_rms": noise,
+            "noise_fraction": noise / mean if mean else math.nan}

@@ -76,6 +76,38 @@ def hydrostatic_plot(result, out_dir) -> Path:
     return _save(fig, Path(out_dir) / "validation_hydrostatic.png")
 
 
+def lobovsky_plot(result, out_dir) -> Path:
+    """Downstream-wall pressure at the four sensors against Lobovsky et al. (2014), H = 0.3 m."""
+    case = result.case
+    H = max(b.max[-1] for b in case.fluid.block)
+    rho = case.fluid.density
+    g = abs(case.physics.gravity[-1])
+    ts = math.sqrt(H / g)
+    T = result.probes["time"] / ts
+    exp = val.lobovsky_pressure()
+    names = [p.name for p in case.probe if p.kind == "pressure"]
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.3 * len(names)), sharex=True, squeeze=False)
+    for ax, n in zip(axes[:, 0], names):
+        p = result.probes[n] / (rho * g * H)
+        m = val.impact_metrics(T, p, ts)
+        ax.plot(T, p, lw=0.8, label="mpsflow")
+        if n in exp:
+            e = val.impact_metrics(exp["T"], exp[n], ts)
+            ax.plot(exp["T"], exp[n], "k-", lw=0.6, alpha=0.6, label="Lobovsky et al. 2014 (event 5)")
+            ax.set_title(f"{n}: arrival T {m['arrival_T']:.2f} (exp {e['arrival_T']:.2f}), plateau "
+                         f"{m['plateau_mean']:.2f} (exp {e['plateau_mean']:.2f}), noise "
+                         f"{100 * m['noise_fraction']:.0f}% of mean", fontsize=9)
+        ax.axvspan(3.0, 5.5, color="0.9", zorder=0)
+        ax.set_ylabel("p / (ρ g H)")
+        ax.grid(alpha=0.3)
+        ax.set_ylim(-0.2, 3.5)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("T = t √(g/H)")
+    axes[-1, 0].set_xlim(0, max(7.0, float(T[-1])))
+    fig.tight_layout()
+    return _save(fig, Path(out_dir) / "validation_lobovsky.png")
+
+
 def probe_plot(result, out_dir) -> Path:
     """Every probe against time (cases without a reference)."""
     case = result.case
@@ -97,6 +129,8 @@ def validation_plot(result, out_dir) -> Path | None:
         return martin_moyce_plot(result, out_dir)
     if kind == "hydrostatic":
         return hydrostatic_plot(result, out_dir)
+    if kind == "lobovsky":
+        return lobovsky_plot(result, out_dir)
     if result.case.probe:
         return probe_plot(result, out_dir)
     return None

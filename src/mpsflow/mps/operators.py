@@ -304,3 +304,81 @@ def gradient_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, period):
                 v_out[k] = diag[a]
                 k += 1
     return r_out[:k], c_out[:k], v_out[:k]
+
+
+@nb.njit(cache=True, parallel=True)
+def number_density_gradient(pos, ptr, idx, re, src, dst, period):
+    """grad_i n = sum_j re r_ij / |r_ij|^3 over ``src`` neighbours within re: the exact gradient of
+    the number density sum_j w(|r_j - r_i|) with respect to r_i, pointing to the crowded side
+    (r_ij = r_j - r_i)."""
+    n, dim = pos.shape
+    out = np.zeros((n, dim))
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        d = np.empty(dim)
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                dd = min_image(pos[j, a] - pos[i, a], period[a])
+                d[a] = dd
+                r2 += dd * dd
+            if r2 >= re * re or r2 == 0.0:
+                continue
+            f = re / (r2 * np.sqrt(r2))
+            for a in range(dim):
+                out[i, a] += f * d[a]
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
+    """det F_i of the deformation gradient F = dU*/dU[n] (seed eq 28's d U*/d alpha taken over one
+    step, since Rho[n] = rho0 by eq 22), from the MPS-weighted least-squares fit over the ``src``
+    neighbours within re at U[n]: F = A B^-1 with A = sum_j w_ij dU*_ij (x) dU_ij and
+    B = sum_j w_ij dU_ij (x) dU_ij (dU = U_j - U_i), so det F = det A / det B. A particle with a
+    degenerate neighbourhood (det B ~ 0) gets det F = 1."""
+    n, dim = pos_old.shape
+    out = np.ones(n)
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        a = np.zeros((dim, dim))
+        b = np.zeros((dim, dim))
+        d0 = np.empty(dim)
+        d1 = np.empty(dim)
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            for k in range(dim):
+                dd = min_image(pos_old[j, k] - pos_old[i, k], period[k])
+                d0[k] = dd
+                d1[k] = min_image(pos_new[j, k] - pos_new[i, k], period[k])
+                r2 += dd * dd
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            w /= r2  # scale-free fit (each neighbour weighs by direction, as eq 19)
+            for k in range(dim):
+                for m in range(dim):
+                    a[k, m] += w * d1[k] * d0[m]
+                    b[k, m] += w * d0[k] * d0[m]
+        if dim == 2:
+            da = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+            db = b[0, 0] * b[1, 1] - b[0, 1] * b[1, 0]
+        else:
+            da = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+                  + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+            db = (b[0, 0] * (b[1, 1] * b[2, 2] - b[1, 2] * b[2, 1]) - b[0, 1] * (b[1, 0] * b[2, 2] - b[1, 2] * b[2, 0])
+                  + b[0, 2] * (b[1, 0] * b[2, 1] - b[1, 1] * b[2, 0]))
+        tr = 0.0
+        for k in range(dim):
+            tr += b[k, k]
+        if db > 1e-6 * tr ** dim:
+            out[i] = da / db
+    return out

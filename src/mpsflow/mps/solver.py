@@ -69,6 +69,14 @@ class MPSSimulation(ParticleSimulation):
         """Assemble and solve eq 41 at the temporary positions U*; returns P* (all particles)."""
         return self.solve_poisson(pos, dt, n_star, self.source(pos, vel, dt, n_star), x0, "ppe_iterations")
 
+    def density_from_deformation(self, pos_star):
+        """Rho* = rho0 / det(dU*/dU[n]) per particle (seed eq 28, with Rho[n] = rho0 by eq 22)."""
+        t = _time.perf_counter()
+        jac = op.deformation_jacobian(self.pos, pos_star, self.nlist.ptr, self.nlist.idx, self.re_g,
+                                      self._carries_pressure, self._carries_pressure, self.period)
+        self.timers["operators"] += _time.perf_counter() - t
+        return self.rho0 / jac
+
     def solve_poisson(self, pos, dt, n_star, rhs, x0, counter):
         """Solve tau^2 (2d/(lambda n0)) sum_j w_ij (P_i - P_j) + alpha rho0 P_i = rhs_i (eq 41's
         matrix) on the non-surface fluid and wall particles at ``pos`` (number density ``n_star``
@@ -84,6 +92,8 @@ class MPSSimulation(ParticleSimulation):
         self.stats["floating_clusters"] += anchor_floating_clusters(
             A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
         b = rhs[unknown_mask]
+        if not surface.any():  # closed or periodic box: the Neumann problem needs a zero-mean source
+            b = b - b.mean()
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
         x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner)
@@ -96,6 +106,8 @@ class MPSSimulation(ParticleSimulation):
         self.stats.setdefault(counter, []).append(it)
         p = np.zeros(self.n)
         p[unknown_mask] = x
+        if not surface.any():  # no free surface (periodic or closed box): mean fluid pressure = 0
+            p[unknown_mask] -= p[self.fluid].mean()
         if s.clamp_negative_pressure:
             neg = p < 0
             self.stats["negative_clamped"] += int(neg.sum())
@@ -129,11 +141,14 @@ class MPSSimulation(ParticleSimulation):
         "mixed" (Tanaka & Masunaga 2010): Rho* from the continuity equation (eq 36),
         Rho* - rho0 = -tau rho0 div V*, plus mixed_relaxation times rho0 (n* - n0)/n0 so that
         the density error does not drift.
+        "deformation" (the seed's eq 28): Rho* = rho0 / det(dU*/dU[n]), the same drift term added.
         """
         s = self.case.solver
         err = self.rho0 * (n_star - self.n0) / self.n0
         if s.source == "number_density":
             return s.relaxation * err
+        if s.source == "deformation":
+            return (self.density_from_deformation(pos) - self.rho0) + s.mixed_relaxation * err
         v = vel.copy()
         v[~self.fluid] = 0.0
         div = op.divergence(pos, v, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
@@ -197,6 +212,28 @@ class MPSSimulation(ParticleSimulation):
         self.timers["operators"] += _time.perf_counter() - t
         return -(dt / self.rho0) * g
 
+    def shift(self, pos, vel):
+        """Particle shifting (Fickian, Lind et al. 2012 in number-density form): move each fluid
+        particle down the number-density gradient, dr_i = -A l0^2 grad n_i / n0, |dr| <= 0.2 l0;
+        on the free surface only the part along the surface. Velocities are not changed."""
+        ptr, idx = self._neighbors(pos)
+        t = _time.perf_counter()
+        f = self.fluid
+        g = op.number_density_gradient(pos, ptr, idx, self.re_n, self._everyone, f, self.period)
+        n_now = op.number_density(pos, ptr, idx, self.re_n, self.period)
+        dr = -(self.case.solver.shifting * self.l0 ** 2 / self.n0) * g
+        surf = f & (n_now < self.beta * self.n0)
+        if surf.any():
+            nrm = g[surf]
+            nn = np.sqrt((nrm ** 2).sum(axis=1, keepdims=True))
+            nrm = np.divide(nrm, nn, out=np.zeros_like(nrm), where=nn > 0)
+            dr[surf] -= (dr[surf] * nrm).sum(axis=1, keepdims=True) * nrm
+        mag = np.sqrt((dr ** 2).sum(axis=1, keepdims=True))
+        cap = 0.2 * self.l0
+        dr *= np.minimum(1.0, cap / np.maximum(mag, 1e-300))
+        pos[f] += dr[f]
+        self.timers["operators"] += _time.perf_counter() - t
+
     # ------------------------------------------------------------------ the step
     def step(self, dt):
         s = self.case.solver
@@ -217,6 +254,8 @@ class MPSSimulation(ParticleSimulation):
         dv[~f] = 0.0
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
+        if s.shifting > 0:
+            self.shift(pos, vel)
         self.walls.apply(pos, vel, f)
         self.pos, self.vel = pos, vel
         self.pressure_temporal = p

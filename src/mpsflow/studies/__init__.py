@@ -1,0 +1,1 @@
+"""Reproducible studies behind docs/ (run by `make validate`)."""

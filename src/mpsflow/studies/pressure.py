@@ -1,0 +1,204 @@
+"""The pressure study of issue 3: each pressure improvement alone and combined, measured.
+
+    python -m mpsflow.studies.pressure [--quick] [--out runs/pressure-study] [--docs docs]
+
+Schemes (``[solver]`` settings over the case's own): standard MPS (Koshizuka & Oka:
+number-density source, P*, no shifting), + particle shifting, + the seed's
+deformation source (eq 28), + mixed source, + real pressure P[n+1] (least squares).
+Cases: hydrostatic_2d (bottom-pressure mean, noise after settling, spurious speed),
+dam_break_lobovsky_2d (sensor P1: arrival, first peak, plateau, post-impact noise
+against Lobovsky et al. 2014) and taylor_green_2d at three resolutions (pressure L1
+error of P and P*, velocity decay at t = 1). Writes docs/pressure-study.md and
+docs/img/pressure_*.png.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from .. import load_case, run
+from ..errors import SimulationError
+from ..validation import impact_metrics, lobovsky_pressure
+
+SCHEMES = {
+    "standard": ["solver.shifting=0.0"],
+    "shifting": ["solver.shifting=0.02"],
+    "deformation": ["solver.shifting=0.0", 'solver.source="deformation"'],
+    "deformation+shifting": ["solver.shifting=0.02", 'solver.source="deformation"'],
+    "mixed+shifting": ["solver.shifting=0.02", 'solver.source="mixed"'],
+    "default": [],
+}
+QUIET = ["output.progress=false", "output.animation=false", "output.vtu=false"]
+
+
+def _run(name, extra, out):
+    case = load_case(name, QUIET + extra)
+    try:
+        return case, run(case, out, force=True)
+    except SimulationError as e:
+        return case, str(e)
+
+
+def hydrostatic(scheme, extra, out, end):
+    case, res = _run("hydrostatic_2d", extra + [f"time.end={end}"], out / f"hydrostatic_{scheme}")
+    if isinstance(res, str):
+        return {"scheme": scheme, "error": res}
+    t = res.probes["time"]
+    p = res.probes["bottom"] / (case.fluid.density * 9.81 * 0.5)
+    s = t >= end / 2
+    v = np.sqrt((res.vel[res.kind == 0] ** 2).sum(1))
+    return {"scheme": scheme, "mean": float(p[s].mean()), "std": float(p[s].std()), "min": float(p[s].min()),
+            "max": float(p[s].max()), "speed_rms": float(np.sqrt((v ** 2).mean())), "speed_max": float(v.max()),
+            "t": t, "p": p}
+
+
+def lobovsky(scheme, extra, out, end):
+    case, res = _run("dam_break_lobovsky_2d", extra + [f"time.end={end}"], out / f"lobovsky_{scheme}")
+    if isinstance(res, str):
+        return {"scheme": scheme, "error": res}
+    H, g = 0.3, 9.81
+    ts = math.sqrt(H / g)
+    T = res.probes["time"] / ts
+    p = res.probes["P1"] / (case.fluid.density * g * H)
+    m = impact_metrics(T, p, ts)
+    m.update(scheme=scheme, T=T, p=p, pss=res.summary["particle_steps_per_s"])
+    return m
+
+
+def taylor_green(scheme, extra, out, spacings, end):
+    rows = []
+    for l0 in spacings:
+        case, res = _run("taylor_green_2d", extra + [f"particles.spacing={l0}", f"time.end={end}"],
+                         out / f"tg_{scheme}_{l0:g}")
+        if isinstance(res, str):
+            rows.append({"l0": l0, "error": res})
+            continue
+        sim = res.sim
+        f = sim.fluid
+        x, y = sim.pos[f, 0], sim.pos[f, 1]
+        b = -8 * math.pi ** 2 / 100
+        pe = -math.exp(2 * b * sim.time) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
+        pe -= pe.mean()
+
+        def l1(pp):
+            return float(np.abs((pp - pp.mean()) - pe).mean() / np.abs(pe).max())
+
+        umax = float(np.sqrt((sim.vel[f] ** 2).sum(1)).max())
+        rows.append({"l0": l0, "L1_p": l1(sim.pressure[f]), "L1_pstar": l1(sim.pressure_temporal[f]),
+                     "decay_err": umax / math.exp(b * sim.time) - 1.0})
+    return {"scheme": scheme, "rows": rows}
+
+
+def _order(rows, key):
+    ok = [r for r in rows if key in r]
+    if len(ok) < 2:
+        return math.nan
+    return float(math.log(ok[0][key] / ok[-1][key]) / math.log(ok[0]["l0"] / ok[-1]["l0"]))
+
+
+def write_doc(docs: Path, hyd, lob, tg, quick: bool):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    img = docs / "img"
+    img.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for h in hyd:
+        if "t" in h:
+            ax.plot(h["t"], h["p"], lw=0.7, label=h["scheme"])
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("bottom p / (ρ g H)")
+    ax.set_ylim(0.5, 1.5)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(img / "pressure_hydrostatic.png", dpi=110)
+    plt.close(fig)
+    exp = lobovsky_pressure()
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(exp["T"], exp["P1"], "k-", lw=0.6, alpha=0.6, label="Lobovsky et al. 2014, event 5")
+    for m in lob:
+        if "T" in m:
+            ax.plot(m["T"], m["p"], lw=0.7, label=m["scheme"])
+    ax.axvspan(3.0, 5.5, color="0.9", zorder=0)
+    ax.set_xlabel("T = t √(g/H)")
+    ax.set_ylabel("P1 (3 mm) p / (ρ g H)")
+    ax.set_ylim(-0.2, 3.5)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(img / "pressure_lobovsky.png", dpi=110)
+    plt.close(fig)
+
+    e = impact_metrics(exp["T"], exp["P1"], math.sqrt(0.3 / 9.81))
+    lines = [
+        "# Pressure study (issue 3)",
+        "",
+        f"Written by `python -m mpsflow.studies.pressure{' --quick' if quick else ''}` on "
+        f"{_dt.date.today().isoformat()}, {platform.processor() or platform.machine()}, "
+        f"{'quick (short runs)' if quick else 'full'} settings.",
+        "",
+        "## Hydrostatic tank (hydrostatic_2d, l0 = 0.01 m, second half of the run)",
+        "",
+        "| scheme | bottom mean / ρgH | std | min | max | particle speed rms | max |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for h in hyd:
+        if "error" in h:
+            lines.append(f"| {h['scheme']} | failed: {h['error'][:80]} | | | | | |")
+        else:
+            lines.append(f"| {h['scheme']} | {h['mean']:.4f} | {100 * h['std']:.2f}% | {h['min']:.3f} | "
+                         f"{h['max']:.3f} | {h['speed_rms']:.4f} m/s | {h['speed_max']:.3f} m/s |")
+    lines += ["", "![](img/pressure_hydrostatic.png)", "",
+              "## Lobovsky dam break, sensor P1 (3 mm)", "",
+              "| scheme | arrival T | first peak | plateau mean (3 ≤ T ≤ 5.5) | noise / mean |",
+              "|---|---|---|---|---|",
+              f"| experiment (event 5) | {e['arrival_T']:.3f} | {e['first_peak']:.2f} | {e['plateau_mean']:.3f} | "
+              f"{100 * e['noise_fraction']:.1f}% |"]
+    for m in lob:
+        if "error" in m:
+            lines.append(f"| {m['scheme']} | failed: {m['error'][:80]} | | | |")
+        else:
+            lines.append(f"| {m['scheme']} | {m['arrival_T']:.3f} | {m['first_peak']:.2f} | "
+                         f"{m['plateau_mean']:.3f} | {100 * m['noise_fraction']:.1f}% |")
+    lines += ["", "![](img/pressure_lobovsky.png)", "", "## Taylor–Green vortex (Re = 100), at the end time", "",
+              "| scheme | l0 | L1 error of P | L1 error of P* | u_max decay error |", "|---|---|---|---|---|"]
+    for t in tg:
+        for r in t["rows"]:
+            if "error" in r:
+                lines.append(f"| {t['scheme']} | {r['l0']:g} | failed: {r['error'][:80]} | | |")
+            else:
+                lines.append(f"| {t['scheme']} | {r['l0']:g} | {r['L1_p']:.4f} | {r['L1_pstar']:.4f} | "
+                             f"{100 * r['decay_err']:+.2f}% |")
+        lines.append(f"| {t['scheme']} | observed order | {_order(t['rows'], 'L1_p'):.2f} | "
+                     f"{_order(t['rows'], 'L1_pstar'):.2f} | |")
+    (docs / "pressure-study.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m mpsflow.studies.pressure")
+    ap.add_argument("--out", default="runs/pressure-study")
+    ap.add_argument("--docs", default="docs")
+    ap.add_argument("--quick", action="store_true", help="short runs (minutes), for a smoke check")
+    a = ap.parse_args(argv)
+    out, docs = Path(a.out), Path(a.docs)
+    h_end, l_end, tg_end = (0.6, 0.75, 0.2) if a.quick else (2.0, 1.2, 1.0)
+    spacings = (0.05, 0.04) if a.quick else (0.04, 0.02, 0.01)
+    hyd = [hydrostatic(s, x, out, h_end) for s, x in SCHEMES.items()]
+    lob = [lobovsky(s, x, out, l_end) for s, x in SCHEMES.items() if s in ("standard", "shifting", "default")]
+    tg = [taylor_green(s, x, out, spacings, tg_end) for s, x in SCHEMES.items() if s in ("standard", "default")]
+    write_doc(docs, hyd, lob, tg, a.quick)
+    print(f"wrote {docs / 'pressure-study.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
