@@ -20,6 +20,7 @@ test: $(STAMP)
 
 validate: $(STAMP)
 	$(BIN)/python -m mpsflow.validate
+	$(BIN)/python -m mpsflow.studies.pressure
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ppe.py --quick
