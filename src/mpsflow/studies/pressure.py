@@ -8,7 +8,7 @@ deformation source (eq 28), + mixed source, + real pressure P[n+1] (least square
 Cases: hydrostatic_2d (bottom-pressure mean, noise after settling, spurious speed),
 dam_break_lobovsky_2d (sensor P1: arrival, first peak, plateau, post-impact noise
 against Lobovsky et al. 2014) and taylor_green_2d at three resolutions (pressure L1
-error of P and P*, velocity decay at t = 1). Writes docs/pressure-study.md and
+error of P and P*, velocity decay at t = 1). Writes docs/pressure-study-results.md and
 docs/img/pressure_*.png.
 """
 from __future__ import annotations
@@ -180,7 +180,7 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
                              f"{100 * r['decay_err']:+.2f}% |")
         lines.append(f"| {t['scheme']} | observed order | {_order(t['rows'], 'L1_p'):.2f} | "
                      f"{_order(t['rows'], 'L1_pstar'):.2f} | |")
-    (docs / "pressure-study.md").write_text("\n".join(lines) + "\n")
+    (docs / "pressure-study-results.md").write_text("\n".join(lines) + "\n")
 
 
 def main(argv=None) -> int:
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     lob = [lobovsky(s, x, out, l_end) for s, x in SCHEMES.items() if s in ("standard", "shifting", "default")]
     tg = [taylor_green(s, x, out, spacings, tg_end) for s, x in SCHEMES.items() if s in ("standard", "default")]
     write_doc(docs, hyd, lob, tg, a.quick)
-    print(f"wrote {docs / 'pressure-study.md'}")
+    print(f"wrote {docs / 'pressure-study-results.md'}")
     return 0
 
 
