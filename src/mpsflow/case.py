@@ -82,6 +82,11 @@ class Time(_Section):
     dt: Union[Literal["auto"], float] = "auto"
     courant: float = Field(default=0.2, gt=0, le=1.0)
     dt_max: float = Field(default=1.0e-3, gt=0, allow_inf_nan=False)
+    # blow-up guard: a fluid particle's |v| dt / l0 after a step above courant_limit stops the
+    # run (exit 3), or with on_courant = "warn" is counted (summary "courant_exceeded") and the
+    # run goes on
+    courant_limit: float = Field(default=1.0, gt=0, le=100.0)
+    on_courant: Literal["stop", "warn"] = "stop"
 
     @field_validator("dt")
     @classmethod

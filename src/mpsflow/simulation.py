@@ -47,6 +47,7 @@ class ParticleSimulation:
         self.nlist = NeighborList(self.lo, self.hi, cutoff, case.solver.neighbor_skin * self.l0, self.period)
         self.nlist.build(self.pos, active=~self.dummy)  # dummy particles need no list of their own
         self.max_courant = 0.0
+        self.courant_exceeded = 0
         self.walls = BoxWalls(case, self.period)
         self._probe_setup()
 
@@ -141,11 +142,21 @@ class ParticleSimulation:
         speed = np.sqrt((self.vel[f] ** 2).sum(axis=1))
         k = int(np.argmax(speed))
         c = float(speed[k]) * dt / self.l0
-        if c > self.courant_limit:
+        limit = getattr(self.case.time, "courant_limit", self.courant_limit)
+        if c > limit and getattr(self.case.time, "on_courant", "stop") == "warn":
+            if not self.courant_exceeded:
+                import sys
+
+                print(f"mpsflow: warning: step {self.step_count}, t = {self.time:.6g} s: Courant number "
+                      f"{c:.3g} above time.courant_limit = {limit:g} (on_courant = 'warn': counted, run goes on)",
+                      file=sys.stderr)
+            self.courant_exceeded += 1
+            return
+        if c > limit:
             i = int(f[k])
             raise SimulationError(
                 f"step {self.step_count}, t = {self.time:.6g} s: Courant number {c:.3g} above the limit "
-                f"{self.courant_limit:g} at fluid particle {self.ids[i]} (position {self.pos[i].tolist()}, "
+                f"{limit:g} at fluid particle {self.ids[i]} (position {self.pos[i].tolist()}, "
                 f"speed {speed[k]:.3g} m/s, dt = {dt:.3g} s); hint: reduce time.courant, time.dt_max or time.dt")
 
     def leaked(self) -> np.ndarray:
@@ -204,5 +215,5 @@ class ParticleSimulation:
         return pts.copy(), np.asarray(point_data["pressure"], np.float64)[show].copy(), kind[show].copy()
 
     def summary(self) -> dict:
-        return {"max_courant": self.max_courant, "neighbor_builds": self.nlist.builds,
-                "wall_reflections": self.walls.count}
+        return {"max_courant": self.max_courant, "courant_exceeded": self.courant_exceeded,
+                "neighbor_builds": self.nlist.builds, "wall_reflections": self.walls.count}
