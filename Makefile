@@ -21,6 +21,7 @@ test: $(STAMP)
 validate: $(STAMP)
 	$(BIN)/python -m mpsflow.validate
 	$(BIN)/python -m mpsflow.studies.pressure
+	$(BIN)/python -c "from mpsflow.sph.study import run_study; run_study('runs/validate/mps-vs-sph')"
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_ppe.py --quick

@@ -32,7 +32,7 @@ def martin_moyce_plot(result, out_dir) -> Path:
     Te, Ze = val.martin_moyce_front()
     base, best, shift = val.front_errors(t, front, L, g)
     fig, ax = plt.subplots(figsize=(6, 4.5))
-    ax.plot(T, front / L, "-", label="mpsflow MPS")
+    ax.plot(T, front / L, "-", label=f"mpsflow {case.solver.method.upper()}")
     ax.plot(T + shift, front / L, "--", alpha=0.7, label=f"mpsflow, shifted by {shift:+.2f}")
     ax.plot(Te, Ze, "o", mfc="none", label="Martin & Moyce 1952 (n²=2)")
     ax.set_xlabel("T = t √(2g/L)")

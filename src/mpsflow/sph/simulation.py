@@ -1,0 +1,244 @@
+"""Explicit weakly-compressible SPH (the seed's eq 44: Navier-Stokes closed by p = F(rho)).
+
+One step is velocity Verlet (kick-drift-kick) with the density as a position-like
+variable, so the acoustic pair (rho, v) is integrated symplectically; the
+continuity and the momentum equation are each evaluated once per step, and the
+acceleration at the end of a step is the one at the start of the next:
+
+    v^{n+1/2} = v^n + dt/2 a^n
+    rho^{n+1} = rho^n + dt (D rho/Dt)(x^n, v^{n+1/2})                 (equations.continuity_rate)
+    x^{n+1}   = x^n + dt v^{n+1/2}
+    p^{n+1}   = F(rho^{n+1}) on the fluid (Tait); walls: p_w, rho_w, ghost velocity from the
+                fluid at x^{n+1} (Adami, Hu & Adams 2012)              (equations.adami_wall_state)
+    a^{n+1}   = a(x^{n+1}, rho^{n+1}, p^{n+1}; v^{n+1/2} in the viscous terms)
+                                                                       (equations.momentum_rate)
+    v^{n+1}   = v^{n+1/2} + dt/2 a^{n+1}
+
+dt = min(cfl_acoustic h / c0, cfl_force sqrt(h / max|a|), cfl_viscous h^2 / nu,
+time.courant l0 / max|v|, time.dt_max). Wall and dummy particles are the same
+particles MPS uses (geometry.py); all of them are Adami wall particles.
+"""
+from __future__ import annotations
+
+import math
+import time as _time
+
+import numpy as np
+
+from ..errors import CaseError, SimulationError
+from ..simulation import ParticleSimulation
+from . import equations as eq
+from .kernels import KERNELS, sigma
+
+
+class WCSPHSimulation(ParticleSimulation):
+    def __init__(self, case):
+        s = case.solver.sph
+        l0 = case.particles.spacing
+        self.h = s.smoothing_ratio * l0
+        t = case.tank
+        layers = t.wall_layers + t.dummy_layers
+        if layers * l0 < 2.0 * self.h * (1 - 1e-9):
+            raise CaseError(
+                f"case key 'solver.sph.smoothing_ratio' = {s.smoothing_ratio!r}: the kernel support 2h = "
+                f"{2 * s.smoothing_ratio:g} l0 is thicker than the {layers} wall + dummy layers; "
+                "raise tank.dummy_layers or lower the ratio")
+        super().__init__(case, cutoff=2.0 * self.h)
+        self.sph = s
+        # Adami walls: every wall and dummy particle extrapolates its state from the fluid
+        self.kind_i8 = self.kind.astype(np.int8)
+        self.nlist.build(self.pos, active=np.ones(self.n, np.bool_))
+        self.kernel = KERNELS[s.kernel]
+        self.sig = sigma(self.kernel, self.dim, self.h)
+        self.mass = self.rho0 * l0 ** self.dim
+        self.gamma = s.gamma
+        self.g_abs = float(np.sqrt((self.gravity ** 2).sum()))
+        self.fluid_height = self._fluid_height()
+        if s.max_speed == "auto":
+            if self.g_abs == 0.0 and s.sound_speed == "auto":
+                raise CaseError("case key 'solver.sph.sound_speed' = 'auto': no gravity to estimate the speed "
+                                "from; set solver.sph.sound_speed or solver.sph.max_speed")
+            self.max_speed = math.sqrt(2.0 * self.g_abs * self.fluid_height)
+        else:
+            self.max_speed = float(s.max_speed)
+        self.c0 = self.max_speed / s.mach if s.sound_speed == "auto" else float(s.sound_speed)
+        self.B = self.c0 ** 2 * self.rho0 / self.gamma
+        self.rho = np.full(self.n, self.rho0)
+        self.inv_rho = np.full(self.n, 1.0 / self.rho0)
+        self._hydrostatic_start()
+        self.vwall = np.zeros_like(self.pos)
+        self.S = np.zeros((self.n, eq.state_width(self.dim)))  # packed state, see equations.pack_state
+        self.acc = None
+        self.drho = np.zeros(self.n)
+        self.amax = 0.0
+        self.max_mach = 0.0
+        self.dt_limits: dict[str, float] = {}
+        self.dt_counts: dict[str, int] = {}
+        self.timers = {"neighbors": 0.0, "continuity": 0.0, "walls": 0.0, "momentum": 0.0, "integrate": 0.0}
+        self.acceleration()  # the walls' state and the rates of the start (the first frame shows wall pressures)
+
+    # ------------------------------------------------------------------ set-up
+    def _fluid_height(self) -> float:
+        """Height of the fluid along gravity: top of the highest block minus bottom of the lowest
+        (blocks' vertical axis = the last one)."""
+        blocks = self.case.fluid.block
+        return max(b.max[-1] for b in blocks) - min(b.min[-1] for b in blocks)
+
+    def _hydrostatic_start(self) -> None:
+        """Start from hydrostatic equilibrium. In each vertical lattice column a particle with k
+        particles above it carries p = rho0 g l0 (k + 1/2) (the weight above it), rho from the
+        inverse Tait equation, and the column is compressed to match: each particle's height
+        shrinks to l0 rho0 / rho, so that the particle volumes m / rho tile the fluid. (On the
+        uncompressed lattice the volumes would be short by p / (rho0 c0^2), and the wall would
+        carry the weight only at a bottom pressure about twice that fraction above rho g H.)"""
+        f = np.flatnonzero(self.fluid)
+        if self.g_abs > 0 and np.allclose(self.gravity[:-1], 0.0) and self.gravity[-1] < 0 and f.size:
+            x = self.pos[f]
+            key = np.floor((x[:, :-1] - x[:, :-1].min(axis=0)) / self.l0 + 0.5).astype(np.int64)  # lattice columns
+            _, col = np.unique(key, axis=0, return_inverse=True)
+            col = col.ravel()
+            order = np.lexsort((-x[:, -1], col))  # by column, top first
+            c = col[order]
+            first = np.r_[True, c[1:] != c[:-1]]
+            start = np.maximum.accumulate(np.where(first, np.arange(len(c)), 0))
+            above = np.arange(len(c)) - start  # particles above, in the same column
+            p = np.empty(len(c))
+            p[order] = self.rho0 * self.g_abs * self.l0 * (above + 0.5)
+            rho = self.rho0 * (1.0 + p / self.B) ** (1.0 / self.gamma)
+            self.rho[f] = rho
+            # compression: shift each particle down by the shortening of the particles below it
+            # (cumulative from the bottom of its column) plus half its own
+            short = self.l0 * (1.0 - self.rho0 / rho)
+            sh = short[order][::-1]  # by column, bottom first
+            cr = c[::-1]
+            cum = np.cumsum(sh)
+            base = np.where(np.r_[True, cr[1:] != cr[:-1]], cum - sh, 0.0)
+            base = np.maximum.accumulate(base)
+            below = cum - sh - base
+            shift = np.empty(len(c))
+            shift[order[::-1]] = below + 0.5 * sh
+            self.pos[f, -1] -= shift
+            self.nlist.build(self.pos)
+        eq.equation_of_state(self.rho, self.pressure, self.inv_rho, self.kind_i8, self.rho0, self.B, self.gamma)
+
+    # ------------------------------------------------------------------ rates
+    def _neighbors(self):
+        t = _time.perf_counter()
+        self.nlist.update(self.pos)
+        self.timers["neighbors"] += _time.perf_counter() - t
+        return self.nlist.ptr, self.nlist.idx
+
+    def density_rate(self) -> None:
+        """D rho/Dt of the fluid at the current positions and velocities (walls as last extrapolated)."""
+        s = self.sph
+        ptr, idx = self._neighbors()
+        t = _time.perf_counter()
+        eq.pack_state(self.S, self.pos, self.vel, self.rho, self.inv_rho, self.pressure, self.kind_i8)
+        eq.continuity_rate(self.S, self.kind_i8, ptr, idx, self.kernel, self.h, self.sig, self.mass, self.gravity,
+                           self.rho0, self.c0, s.delta if s.density_diffusion != "none" else 0.0,
+                           s.density_diffusion == "fourtakas", self.period, self.drho)
+        self.timers["continuity"] += _time.perf_counter() - t
+
+    def acceleration(self) -> None:
+        """Pressure from the density (Tait), the wall state (Adami), then the fluid's acceleration."""
+        s = self.sph
+        ptr, idx = self._neighbors()
+        t1 = _time.perf_counter()
+        eq.equation_of_state(self.rho, self.pressure, self.inv_rho, self.kind_i8, self.rho0, self.B, self.gamma)
+        eq.pack_state(self.S, self.pos, self.vel, self.rho, self.inv_rho, self.pressure, self.kind_i8)
+        eq.adami_wall_state(self.S, self.kind_i8, ptr, idx, self.kernel, self.h, self.sig, self.gravity, self.rho0,
+                            self.B, self.gamma, self.period, self.pressure, self.rho, self.vwall)
+        t2 = _time.perf_counter()
+        if self.acc is None:
+            self.acc = np.zeros_like(self.pos)
+        eq.momentum_rate(self.S, self.kind_i8, ptr, idx, self.kernel, self.h, self.sig, self.mass, self.gravity,
+                         self.c0, self.nu, s.artificial_viscosity, s.wall == "no_slip", self.period, self.acc)
+        self.amax = eq.max_norm(self.acc, self.kind_i8)
+        t3 = _time.perf_counter()
+        self.timers["walls"] += t2 - t1
+        self.timers["momentum"] += t3 - t2
+
+    # ------------------------------------------------------------------ time step
+    def stable_dt(self) -> float:
+        s = self.sph
+        if self.acc is None:
+            self.acceleration()
+        lim = {"acoustic": s.cfl_acoustic * self.h / self.c0}
+        if self.amax > 0:
+            lim["force"] = s.cfl_force * math.sqrt(self.h / self.amax)
+        if self.nu > 0:
+            lim["viscous"] = s.cfl_viscous * self.h * self.h / self.nu
+        v = eq.max_norm(self.vel, self.kind_i8)
+        tc = self.case.time
+        lim["dt_max"] = tc.dt_max
+        if v > 0:
+            lim["courant"] = tc.courant * self.l0 / v
+        name = min(lim, key=lim.get)
+        self.dt_limits = lim
+        self.dt_counts[name] = self.dt_counts.get(name, 0) + 1
+        return lim[name]
+
+    def step(self, dt):
+        if self.acc is None:
+            self.acceleration()
+        if dt > 2.0 * self.h / self.c0 * self.sph.cfl_acoustic and self.case.time.dt != "auto":
+            raise CaseError(
+                f"case key 'time.dt' = {self.case.time.dt!r}: above twice the acoustic limit "
+                f"{self.sph.cfl_acoustic:g} h / c0 = {self.sph.cfl_acoustic * self.h / self.c0:.3g} s of WCSPH; "
+                "use time.dt = 'auto'")
+        k = self.kind_i8
+        t = _time.perf_counter()
+        eq.kick(self.vel, self.acc, k, 0.5 * dt)
+        self.timers["integrate"] += _time.perf_counter() - t
+        self.density_rate()
+        t = _time.perf_counter()
+        eq.drift(self.pos, self.vel, self.rho, self.drho, k, dt)
+        self.walls.apply(self.pos, self.vel, self.fluid)  # a guard only: Adami walls should never need it
+        self.timers["integrate"] += _time.perf_counter() - t
+        self.acceleration()
+        t = _time.perf_counter()
+        eq.kick(self.vel, self.acc, k, 0.5 * dt)
+        self.timers["integrate"] += _time.perf_counter() - t
+        self.time += dt
+        self.step_count += 1
+        v = eq.max_norm(self.vel, k)
+        self.max_mach = max(self.max_mach, v / self.c0)
+        self.max_courant = max(self.max_courant, v * dt / self.l0)
+        return {}
+
+    def check(self) -> None:
+        """The shared checks, then the density: a fluid density off by more than 30% means the
+        weakly-compressible model has broken down (Mach far above 0.1, or an instability)."""
+        super().check()
+        r = self.rho[self.fluid] / self.rho0
+        bad = ~np.isfinite(r) | (r < 0.7) | (r > 1.3)
+        if bad.any():
+            i = int(np.flatnonzero(self.fluid)[np.flatnonzero(bad)[0]])
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: fluid particle {self.ids[i]} has density "
+                f"{self.rho[i]:.6g} ({self.rho[i] / self.rho0:.3f} rho0) at {self.pos[i].tolist()}; "
+                "hint: raise solver.sph.sound_speed or lower solver.sph.cfl_acoustic")
+
+    # ------------------------------------------------------------------ output
+    def extra_fields(self):
+        return {"density": self.rho}
+
+    def summary(self):
+        out = super().summary()
+        f = self.fluid
+        ratio = self.rho[f] / self.rho0
+        bound = max(self.dt_counts, key=self.dt_counts.get) if self.dt_counts else "fixed (time.dt)"
+        out.update({
+            "sound_speed": self.c0,
+            "max_speed_estimate": self.max_speed,
+            "max_mach": self.max_mach,
+            "smoothing_length": self.h,
+            "kernel": self.sph.kernel,
+            "dt_bound_by": bound,
+            "dt_bound_counts": dict(self.dt_counts),
+            "dt_limits_last_s": dict(self.dt_limits),
+            "density_ratio_min": float(ratio.min()) if ratio.size else 1.0,
+            "density_ratio_max": float(ratio.max()) if ratio.size else 1.0,
+            "time_split_s": dict(self.timers),
+        })
+        return out
