@@ -212,7 +212,7 @@ class MPSSimulation(ParticleSimulation):
         self.timers["operators"] += _time.perf_counter() - t
         return -(dt / self.rho0) * g
 
-    def shift(self, pos, vel):
+    def shift(self, pos):
         """Particle shifting (Fickian, Lind et al. 2012 in number-density form): move each fluid
         particle down the number-density gradient, dr_i = -A l0^2 grad n_i / n0, |dr| <= 0.2 l0;
         on the free surface only the part along the surface. Velocities are not changed."""
@@ -255,7 +255,7 @@ class MPSSimulation(ParticleSimulation):
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
         if s.shifting > 0:
-            self.shift(pos, vel)
+            self.shift(pos)
         self.walls.apply(pos, vel, f)
         self.pos, self.vel = pos, vel
         self.pressure_temporal = p
