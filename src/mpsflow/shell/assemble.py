@@ -33,43 +33,53 @@ class Pattern:
         return int(self.indices.shape[0])
 
 
-def build_pattern(n: int, tris: np.ndarray, hinges: np.ndarray) -> Pattern:
-    """CSR pattern of the 3N x 3N matrices and per-element block offsets."""
-    ii, jj = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
-    ta = tris[:, ii.ravel()].ravel()
-    tb = tris[:, jj.ravel()].ravel()
-    hi, hj = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
-    ha = hinges[:, hi.ravel()].ravel()
-    hb = hinges[:, hj.ravel()].ravel()
+def block_pattern(n: int, a: np.ndarray, b: np.ndarray):
+    """Vertex-block CSR pattern of an n x n block matrix with 3x3 blocks at the
+    (a, b) pairs (duplicates allowed; the diagonal is always included).
+
+    Layout: block k = (row vertex a, k-th block of the row) stores its entry
+    (r, c) at data index 9 vptr[a] + r rowlen[a] + 3 (k - vptr[a]) + c, i.e. the
+    scalar CSR of the 3n x 3n matrix. Returns (keys, vptr, vcols, indptr,
+    indices, rowlen) with keys = a n + b of the stored blocks, sorted."""
     ar = np.arange(n)
-    keys = np.concatenate([ta * n + tb, ha * n + hb, ar * n + ar]).astype(np.int64)
-    uniq = np.unique(keys)
-    pa = uniq // n
-    pb = uniq % n
+    keys = np.unique(np.concatenate([np.asarray(a, np.int64).ravel() * n + np.asarray(b, np.int64).ravel(),
+                                     ar * n + ar]))
+    pa = keys // n
+    pb = keys % n
     deg = np.bincount(pa, minlength=n)
     vptr = np.concatenate([[0], np.cumsum(deg)])
-    kpos = np.arange(len(uniq)) - vptr[pa]
+    kpos = np.arange(len(keys)) - vptr[pa]
     rowlen = 3 * deg
-    # scalar CSR
     rows = np.arange(3 * n)
     rv = rows // 3
     rr = rows % 3
     indptr = np.concatenate([[0], 9 * vptr[rv] + (rr + 1) * rowlen[rv]]).astype(np.int64)
-    # entries: pair p (a,k), row offset r, column c -> 9 vptr[a] + r*rowlen[a] + 3k + c
     r_, c_ = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
     pos = (9 * vptr[pa])[:, None] + r_.ravel()[None, :] * rowlen[pa][:, None] + 3 * kpos[:, None] + c_.ravel()[None, :]
-    indices = np.empty(9 * len(uniq), np.int64)
+    indices = np.empty(9 * len(keys), np.int64)
     indices[pos.ravel()] = (3 * pb[:, None] + c_.ravel()[None, :]).ravel()
+    return keys, vptr.astype(np.int64), pb.astype(np.int64), indptr, indices.astype(np.int32), rowlen.astype(np.int64)
 
-    def base(a, b):
-        k = np.searchsorted(uniq, a * n + b) - vptr[a]
-        return 9 * vptr[a] + 3 * k
 
-    tri_base = base(tris[:, :, None], tris[:, None, :]).astype(np.int64)
-    hinge_base = base(hinges[:, :, None], hinges[:, None, :]).astype(np.int64) if len(hinges) else np.zeros((0, 4, 4), np.int64)
-    diag_base = base(ar, ar).astype(np.int64)
-    return Pattern(n, indptr, indices.astype(np.int32), tri_base, hinge_base.reshape(-1, 4, 4),
-                   rowlen.astype(np.int64), diag_base, vptr.astype(np.int64), pb.astype(np.int64))
+def block_base(keys: np.ndarray, vptr: np.ndarray, n: int, a, b) -> np.ndarray:
+    """Data offset 9 vptr[a] + 3 k of the stored block (a, b) (see :func:`block_pattern`)."""
+    k = np.searchsorted(keys, np.asarray(a, np.int64) * n + b) - vptr[a]
+    return (9 * vptr[a] + 3 * k).astype(np.int64)
+
+
+def build_pattern(n: int, tris: np.ndarray, hinges: np.ndarray) -> Pattern:
+    """CSR pattern of the 3N x 3N matrices and per-element block offsets."""
+    ii, jj = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
+    hi, hj = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
+    a = np.concatenate([tris[:, ii.ravel()].ravel(), hinges[:, hi.ravel()].ravel()])
+    b = np.concatenate([tris[:, jj.ravel()].ravel(), hinges[:, hj.ravel()].ravel()])
+    keys, vptr, vcols, indptr, indices, rowlen = block_pattern(n, a, b)
+    ar = np.arange(n)
+    tri_base = block_base(keys, vptr, n, tris[:, :, None], tris[:, None, :])
+    hinge_base = (block_base(keys, vptr, n, hinges[:, :, None], hinges[:, None, :]) if len(hinges)
+                  else np.zeros((0, 4, 4), np.int64))
+    diag_base = block_base(keys, vptr, n, ar, ar)
+    return Pattern(n, indptr, indices, tri_base, hinge_base.reshape(-1, 4, 4), rowlen, diag_base, vptr, vcols)
 
 
 @njit(cache=True)
@@ -253,6 +263,14 @@ class ShellOperator:
         if copy:
             return Evaluation(W, self._fK.copy(), self._fL.copy(), self._Kv.copy(), mat)
         return Evaluation(W, self._fK, self._fL, self._Kv, mat)
+
+    def multigrid(self):
+        """The aggregation multigrid hierarchy of this operator's pattern (built once)."""
+        if getattr(self, "_multigrid", None) is None:
+            from .multigrid import Multigrid
+
+            self._multigrid = Multigrid(self.pattern)
+        return self._multigrid
 
     def stiffness_matrix(self, x, project=None) -> sp.csr_matrix:
         """dK/du at x (seed eq 6)."""

@@ -161,5 +161,6 @@ class ShellSection(_Strict):
     hessian: Literal["projected", "exact"] = "projected"  # exact: full Fréchet derivative
     cg_tol: float = Field(1.0e-6, gt=0)
     cg_max_iter: int = Field(2000, ge=1)
+    cg_preconditioner: Literal["multigrid", "jacobi"] = "multigrid"  # aggregation V-cycle | 3x3 block Jacobi
     dt_implicit: float = Field(5.0e-3, gt=0)  # time.dt = "auto" with the implicit integrator
     explicit_safety: float = Field(0.5, gt=0, le=1.0)  # fraction of 2/omega_max for "auto"

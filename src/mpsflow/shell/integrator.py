@@ -220,6 +220,108 @@ def pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, 
     return x, it, np.sqrt(max(delta, 0.0) / delta0)
 
 
+@njit(cache=True)
+def _jacobi_norm2(P, r):
+    """r^T P r for the block-diagonal P (N,3,3): the residual norm of the stopping test."""
+    s = 0.0
+    for i in range(P.shape[0]):
+        r0, r1, r2 = r[3 * i], r[3 * i + 1], r[3 * i + 2]
+        s += r0 * (P[i, 0, 0] * r0 + P[i, 0, 1] * r1 + P[i, 0, 2] * r2) \
+            + r1 * (P[i, 1, 0] * r0 + P[i, 1, 1] * r1 + P[i, 1, 2] * r2) \
+            + r2 * (P[i, 2, 0] * r0 + P[i, 2, 1] * r1 + P[i, 2, 2] * r2)
+    return s
+
+
+@njit(cache=True)
+def _mg_start(vptr, vcols, data, b, z, kind, normal, P, x0, x, r, fb):
+    """x = z + S x0, r = S (b - A x), fb = S b; returns (fb^T P fb, r^T P r)."""
+    g = x0.copy()
+    _filter(kind, normal, g)
+    for i in range(x.shape[0]):
+        x[i] = z[i] + g[i]
+    _bmatvec(vptr, vcols, data, x, r)
+    for i in range(x.shape[0]):
+        r[i] = b[i] - r[i]
+        fb[i] = b[i]
+    _filter(kind, normal, r)
+    _filter(kind, normal, fb)
+    return _jacobi_norm2(P, fb), _jacobi_norm2(P, r)
+
+
+@njit(cache=True)
+def _mg_cg_update(vptr, vcols, data, kind, normal, P, delta, c, q, x, r):
+    """q = S A c, x += alpha c, r -= alpha q with alpha = delta / c.q;
+    returns (c.q, r^T P r)."""
+    _bmatvec(vptr, vcols, data, c, q)
+    _filter(kind, normal, q)
+    cq = 0.0
+    for i in range(c.shape[0]):
+        cq += c[i] * q[i]
+    if cq <= 0.0:
+        return cq, 0.0
+    alpha = delta / cq
+    for i in range(c.shape[0]):
+        x[i] += alpha * c[i]
+        r[i] -= alpha * q[i]
+    return cq, _jacobi_norm2(P, r)
+
+
+@njit(cache=True)
+def _mg_cg_direction(kind, normal, delta, s, r, c):
+    """c = S (s + beta c), beta = (r.s) / delta; returns r.s."""
+    dnew = 0.0
+    for i in range(s.shape[0]):
+        dnew += r[i] * s[i]
+    beta = dnew / delta if delta != 0.0 else 0.0
+    for i in range(s.shape[0]):
+        c[i] = s[i] + beta * c[i]
+    _filter(kind, normal, c)
+    return dnew
+
+
+def pcg_multigrid(mg, vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, maxit, x0):
+    """The modified PCG of :func:`pcg_filtered` with the aggregation multigrid
+    V-cycle of :mod:`mpsflow.shell.multigrid` (built on S A S + (I - S), exact
+    every step) as preconditioner. Stopping test unchanged: the block-Jacobi
+    norm of the filtered residual below tol times that of S b.
+    Returns (x, iterations, relative residual)."""
+    if not mg.levels:  # mesh too small for a coarse level: the multigrid is block Jacobi
+        return pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, maxit, x0)
+    n = b.shape[0]
+    P = _block_jacobi(data, diag_base, rowlen)
+    x = np.empty(n)
+    r = np.empty(n)
+    fb = np.empty(n)
+    delta0, crit = _mg_start(vptr, vcols, data, b, z, kind, normal, P, x0, x, r, fb)
+    if delta0 <= 0.0:
+        return x, 0, 0.0
+    tol2 = tol * tol * delta0
+    it = 0
+    if crit > tol2:
+        mg.update(data, kind, normal)
+        s = np.empty(n)
+        q = np.empty(n)
+        c = np.zeros(n)
+        delta = 1.0
+        while crit > tol2 and it < maxit:
+            mg.apply(r, s)
+            delta = _mg_cg_direction(kind, normal, delta, s, r, c)  # c = 0 at the start: beta irrelevant
+            if delta <= 0.0:
+                break
+            cq, crit = _mg_cg_update(vptr, vcols, data, kind, normal, P, delta, c, q, x, r)
+            if cq <= 0.0:
+                break
+            it += 1
+        if crit > tol2 and it < maxit:
+            # breakdown (preconditioner not positive definite, e.g. rho underestimated):
+            # sharpen rho for the next steps and finish with block-Jacobi PCG from x
+            mg.estimate_rho(20)
+            x, it2, res = pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol,
+                                       maxit - it, x)
+            return x, it + it2, res
+    return x, it, np.sqrt(max(crit, 0.0) / delta0)
+
+
 # --------------------------------------------------------------- solvers
 def filter_matrix(cons: Constraints) -> sp.csr_matrix:
     """Block-diagonal projector S (I for free, 0 for fixed, I - n n^T for contact)."""
@@ -269,12 +371,15 @@ class StepResult:
 
 def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: float, cons: Constraints,
                   linear: str = "cg", tol: float = 1e-6, maxit: int = 1000,
-                  extra_damping: np.ndarray | None = None, guess: np.ndarray | None = None) -> StepResult:
+                  extra_damping: np.ndarray | None = None, guess: np.ndarray | None = None,
+                  preconditioner: str = "multigrid") -> StepResult:
     """One linearised backward-Euler step (seed eqs 2-7) -> (du, dv).
 
     ``extra_damping`` (N,3,3) optional per-vertex damping blocks (e.g. linearised
     air drag) added to dL/dv; their force is already part of ``f_ext``. ``guess``
-    (N,3) warm start of the CG iteration (e.g. the previous dv)."""
+    (N,3) warm start of the CG iteration (e.g. the previous dv). ``preconditioner``
+    of the CG: "multigrid" (aggregation V-cycle, :mod:`mpsflow.shell.multigrid`)
+    or "jacobi" (3x3 block Jacobi)."""
     import time
 
     t0 = time.perf_counter()
@@ -290,8 +395,14 @@ def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: floa
     if linear == "cg":
         p = op.pattern
         x0 = np.zeros_like(b) if guess is None else np.ascontiguousarray(guess, float).ravel()
-        dv, it, res = pcg_filtered(p.vptr, p.vcols, A.data, b, z, cons.kind, cons.normal,
-                                   p.diag_base, p.rowlen, tol, maxit, x0)
+        if preconditioner == "multigrid":
+            dv, it, res = pcg_multigrid(op.multigrid(), p.vptr, p.vcols, A.data, b, z, cons.kind, cons.normal,
+                                        p.diag_base, p.rowlen, tol, maxit, x0)
+        elif preconditioner == "jacobi":
+            dv, it, res = pcg_filtered(p.vptr, p.vcols, A.data, b, z, cons.kind, cons.normal,
+                                       p.diag_base, p.rowlen, tol, maxit, x0)
+        else:
+            raise ValueError(f"unknown preconditioner {preconditioner!r}")
     elif linear == "direct":
         dv = solve_direct(A, b, cons)
         it, res = 0, 0.0
@@ -300,7 +411,9 @@ def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: floa
     t2 = time.perf_counter()
     reaction = np.zeros_like(b)
     if np.any(cons.kind != FREE):
-        reaction = A @ dv - b
+        p = op.pattern
+        _bmatvec(p.vptr, p.vcols, A.data, dv, reaction)
+        reaction -= b
         reaction[np.repeat(cons.kind == FREE, 3)] = 0.0
     dv = dv.reshape(-1, 3)
     du = displacement_increment(tau, v, dv)

@@ -151,6 +151,7 @@ class ShellSimulation:
                           projected=0)
         self._omega_max = None
         self._dv_prev = None
+        self._dv_prev2 = None
         self._anchor = None
         self._released = np.zeros(n, bool)
 
@@ -250,6 +251,16 @@ class ShellSimulation:
             return float(min(dt, *caps[1:])) if len(caps) > 1 else float(dt)
         return float(min(caps))
 
+    def cg_guess(self) -> np.ndarray | None:
+        """CG start: dv extrapolated linearly from the last two steps (2 dv[n-1] - dv[n-2]),
+        the last dv after one step, none at the first. Only the start changes: CG still
+        iterates to cg_tol."""
+        if self._dv_prev is None:
+            return None
+        if self._dv_prev2 is None:
+            return self._dv_prev
+        return 2.0 * self._dv_prev - self._dv_prev2
+
     def step(self, dt: float) -> dict:
         t0 = _time.perf_counter()
         tau = float(dt)
@@ -261,8 +272,9 @@ class ShellSimulation:
         stats = {}
         if self.integrator == "implicit":
             res = implicit_step(self.op, self.u, v, f, tau, cons, self.linear, self.cfg.cg_tol,
-                                self.cfg.cg_max_iter, extra_damping=D, guess=self._dv_prev)
-            self._dv_prev = res.dv
+                                self.cfg.cg_max_iter, extra_damping=D, guess=self.cg_guess(),
+                                preconditioner=self.cfg.cg_preconditioner)
+            self._dv_prev2, self._dv_prev = self._dv_prev, res.dv
             u_new, v_new = advance(self.u, v, res.du, res.dv)
             impulse = res.reaction
             self.stats["cg_iterations"] += res.iterations
