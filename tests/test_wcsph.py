@@ -162,6 +162,80 @@ def test_rates_match_a_dense_evaluation_of_the_same_equations():
     np.testing.assert_allclose(acc[fl], a_ref, rtol=1e-9, atol=1e-9 * np.abs(a_ref).max())
 
 
+def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
+    """The simulation's passes (equations.fluid_forces: momentum and the continuity factors in one
+    pass; equations.start_step: the continuity from those factors) over fixed-row lists
+    (neighbors.FixedNeighborList, walls listing fluid only) equal the all-pairs sums."""
+    from mpsflow.neighbors import FixedNeighborList
+
+    rng = np.random.default_rng(3)
+    l0 = 0.01
+    h = 1.5 * l0
+    grid = np.array([(i, j) for i in range(12) for j in range(12)], float) * l0
+    pos = grid + rng.uniform(-0.2, 0.2, grid.shape) * l0
+    kind = np.where(grid[:, 1] < 3 * l0, 1, 0).astype(np.int8)
+    n = len(pos)
+    fl = kind == 0
+    rho0, c0 = 1000.0, 20.0
+    b = c0 * c0 * rho0 / 7
+    vel = np.where(fl[:, None], rng.normal(0, 0.3, (n, 2)), 0.0)
+    rho = rho0 * (1 + rng.uniform(-0.01, 0.01, n))
+    p = b * ((rho / rho0) ** 7 - 1)
+    vghost = np.where(fl[:, None], 0.0, rng.normal(0, 0.2, (n, 2)))
+    g = np.array([0.0, -9.81])
+    m, nu, alpha, delta = rho0 * l0 ** 2, 1e-3, 0.1, 0.1
+    nl = FixedNeighborList(pos.min(0) - l0, pos.max(0) + l0, 2 * h, 0.3 * l0, capacity=4)  # grows
+    nl.build(pos, full=fl)
+    assert nl.nbr.shape[1] >= nl.cnt.max() and all(fl[nl.nbr[i, :nl.cnt[i]]].all() for i in np.flatnonzero(~fl))
+    S = np.zeros((n, eq.state_width(2)))
+    eq.pack_state(S, pos, vel, rho, 1 / rho, p, kind)
+    S[~fl, 2:4] = vghost[~fl]
+    S[~fl, 4], S[~fl, 5], S[~fl, 6] = rho[~fl], 1 / rho0, p[~fl]
+    fidx = np.flatnonzero(fl)
+    nf, cap = len(fidx), nl.nbr.shape[1]
+    cj, cw, cc = np.zeros((nf, cap), np.int32), np.zeros((nf, cap, 2)), np.zeros(nf, np.int32)
+    gw, dd, a2, v2 = np.zeros((nf, 2)), np.zeros(nf), np.zeros(nf), np.zeros(nf)
+    acc = np.zeros((n, 2))
+    v = vel.copy()
+    sig = sigma(WENDLAND_C2, 2, h)
+    per = np.zeros(2)
+    eq.fluid_forces(S, fidx, nl.nbr, nl.cnt, WENDLAND_C2, h, sig, m, g, rho0, c0, nu, alpha, True, delta, True, per,
+                    True, 0.0, acc, v, cj, cw, cc, gw, dd, a2, v2)
+    d_ref, a_ref = _dense_rates(pos, vel, rho, p, kind, vghost, h, m, g, rho0, c0, nu, alpha, delta)
+    np.testing.assert_allclose(acc[fl], a_ref, rtol=1e-9, atol=1e-9 * np.abs(a_ref).max())
+    np.testing.assert_allclose(a2, (a_ref ** 2).sum(1), rtol=1e-9)
+    # start_step with dt = 0 and no kick: drho is the continuity rate at (x, v); nothing moves
+    drho = np.zeros(n)
+    x, r, inv, pp = pos.copy(), rho.copy(), 1 / rho, p.copy()
+    inf = np.full(2, np.inf)
+    count, d2 = eq.start_step(S, fidx, cj, cw, cc, gw, dd, x, vel.copy(), acc, r, drho, inv, pp, 0.0, 0.0, rho0, b,
+                              7.0, fl, -inf, inf, np.ones(2, np.bool_), np.zeros((0, 2)), np.zeros((0, 2)), 0.5,
+                              pos.copy(), per, np.zeros(nf))
+    np.testing.assert_allclose(drho[fl], d_ref, rtol=1e-9, atol=1e-9 * np.abs(d_ref).max())
+    assert count == 0 and d2 == 0.0 and np.array_equal(x, pos) and np.array_equal(r, rho)
+
+
+def test_fixed_neighbor_rows_equal_the_shared_list():
+    """FixedNeighborList finds the same neighbours as NeighborList (2D, 3D, periodic axes), with
+    rows of the non-``full`` particles filtered to the ``full`` ones."""
+    from mpsflow.neighbors import FixedNeighborList, NeighborList
+
+    rng = np.random.default_rng(0)
+    for dim, per in [(2, None), (3, None), (2, [1.0, 0.0]), (2, [0.0, 1.0]), (3, [1.0, 0.0, 1.0])]:
+        n = 1500
+        pos = rng.uniform(0, 1, (n, dim))
+        pos[:10] += 0.3  # some outside the box: clamped into the edge cells
+        full = rng.uniform(size=n) < 0.6
+        a = NeighborList(np.zeros(dim), np.ones(dim), 0.08, 0.01, per)
+        a.build(pos, np.ones(n, np.bool_))
+        b = FixedNeighborList(np.zeros(dim), np.ones(dim), 0.08, 0.01, per, capacity=4)
+        b.build(pos, full)
+        for i in range(n):
+            want = {j for j in a.idx[a.ptr[i]:a.ptr[i + 1]].tolist() if full[i] or full[j]}
+            got = b.nbr[i, :b.cnt[i]].tolist()
+            assert set(got) == want and len(got) == len(want), (dim, per, i)
+
+
 def test_case_keys_and_errors():
     c = mpsflow.load_case("dam_break_2d", {"solver.method": "wcsph", "solver.sph.kernel": "cubic_spline"})
     assert c.solver.sph.kernel in KERNELS and c.solver.sph.mach == 0.1

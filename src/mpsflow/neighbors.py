@@ -184,3 +184,152 @@ def _max_disp2(pos, ref, period):
             s += d * d
         m[i] = s
     return m.max() if n else 0.0
+
+
+# ----------------------------------------------------------------------------- fixed-row lists
+@nb.njit(cache=True, inline="always")
+def _scan_run(ps, pos, order, i, fi, full, q0, q1, dim, anyper, period, r2max, nbr, cap, w):
+    """Append to row i the candidates ps[q0:q1] (cell-sorted) within r2max; returns the new count."""
+    for q in range(q0, q1):
+        j = order[q]
+        if j == i or not (fi or full[j]):
+            continue
+        r2 = 0.0
+        for a in range(dim):
+            d = ps[q, a] - pos[i, a]
+            if anyper:
+                d = min_image(d, period[a])
+            r2 += d * d
+        if r2 < r2max:
+            if w < cap:
+                nbr[i, w] = j
+            w += 1
+    return w
+
+
+@nb.njit(cache=True, parallel=True)
+def _fill_rows(pos, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach):
+    """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
+    caller grows it and fills again). Particles are visited in cell order and the candidates
+    of each stencil row are one contiguous run of the cell-sorted positions. A row i with
+    ``full[i]`` lists every particle within r2max; one without lists only the ``full`` ones."""
+    n, dim = pos.shape
+    cap = nbr.shape[1]
+    ps = np.empty((n, dim))
+    for k in nb.prange(n):
+        for a in range(dim):
+            ps[k, a] = pos[order[k], a]
+    # axes padded to 3: (a0, a1, last); cell id = (c0 n1 + c1) n_last + c_last
+    n0 = ncell[0] if dim == 3 else 1
+    n1 = ncell[dim - 2] if dim >= 2 else 1
+    nl = ncell[dim - 1]
+    p0 = periodic[0] if dim == 3 else False
+    p1 = periodic[dim - 2] if dim >= 2 else False
+    pl = periodic[dim - 1]
+    r0 = reach if dim == 3 else 0
+    r1 = reach if dim >= 2 else 0
+    anyper = False
+    for a in range(dim):
+        if period[a] > 0.0:
+            anyper = True
+    for k in nb.prange(n):
+        i = order[k]
+        c = cid[i]
+        cl = c % nl
+        c //= nl
+        c1 = c % n1
+        c0 = c // n1
+        fi = full[i]
+        w = 0
+        for o0 in range(-r0, r0 + 1):
+            k0 = c0 + o0
+            if p0:
+                k0 %= n0
+            elif k0 < 0 or k0 >= n0:
+                continue
+            for o1 in range(-r1, r1 + 1):
+                k1 = c1 + o1
+                if p1:
+                    k1 %= n1
+                elif k1 < 0 or k1 >= n1:
+                    continue
+                base = (k0 * n1 + k1) * nl
+                lo = cl - reach
+                hi = cl + reach
+                # the last axis: one contiguous run of cells, two where a periodic axis wraps
+                a0 = max(lo, 0)
+                a1 = min(hi, nl - 1)
+                b0 = 1
+                b1 = 0
+                if pl:
+                    if lo < 0:
+                        b0 = lo + nl
+                        b1 = nl - 1
+                    elif hi >= nl:
+                        b0 = 0
+                        b1 = hi - nl
+                w = _scan_run(ps, pos, order, i, fi, full, start[base + a0], start[base + a1 + 1], dim, anyper,
+                              period, r2max, nbr, cap, w)
+                if b1 >= b0:
+                    w = _scan_run(ps, pos, order, i, fi, full, start[base + b0], start[base + b1 + 1], dim, anyper,
+                                  period, r2max, nbr, cap, w)
+        cnt[i] = w
+
+
+class FixedNeighborList:
+    """Neighbour list in fixed-capacity rows: the neighbours of i are ``nbr[i, :cnt[i]]``.
+
+    The same cells, stencil, Verlet skin and rebuild rule (a particle moved more than
+    skin/2 since the last build) as :class:`NeighborList`, but one search pass instead of a
+    count and a fill pass (the rows have a fixed capacity, grown when a row overflows), int32
+    indices, candidates scanned from cell-sorted positions (one contiguous run of cells per
+    stencil row) and rows filtered by kind: a particle with ``full[i]`` gets every neighbour,
+    the others only the ``full`` ones (WCSPH: the fluid sees fluid and walls, a wall particle
+    only the fluid it extrapolates from).
+    """
+
+    def __init__(self, lo, hi, cutoff: float, skin: float = 0.0, period=None, capacity: int = 32):
+        inner = NeighborList(lo, hi, cutoff, skin, period)  # the cell geometry
+        self.lo, self.hi, self.period = inner.lo, inner.hi, inner.period
+        self.cutoff, self.skin, self.reach = inner.cutoff, inner.skin, inner.reach
+        self.ncell, self.periodic, self.inv_cell = inner.ncell, inner.periodic, inner.inv_cell
+        self.nbr = np.zeros((0, max(int(capacity), 1)), np.int32)
+        self.cnt = np.zeros(0, np.int32)
+        self.full = np.zeros(0, np.bool_)
+        self._ref = None
+        self.builds = 0
+
+    def build(self, pos: np.ndarray, full: np.ndarray | None = None) -> None:
+        n = pos.shape[0]
+        if full is not None:
+            self.full = np.ascontiguousarray(full, np.bool_)
+        elif self.full.shape[0] != n:
+            self.full = np.ones(n, np.bool_)
+        cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
+        order, start = _bin(cid, int(np.prod(self.ncell)))
+        r2 = (self.cutoff + self.skin) ** 2
+        cap = self.nbr.shape[1]
+        if self.nbr.shape[0] != n:
+            self.nbr = np.empty((n, cap), np.int32)
+            self.cnt = np.empty(n, np.int32)
+        while True:
+            _fill_rows(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, self.full,
+                       self.nbr, self.cnt, self.reach)
+            most = int(self.cnt.max()) if n else 0
+            if most <= self.nbr.shape[1]:
+                break
+            self.nbr = np.empty((n, most + most // 4 + 4), np.int32)  # grow and fill again
+        self._ref = pos.copy()
+        self.builds += 1
+
+    def due(self, max_disp2: float) -> bool:
+        """A rebuild is due: some particle moved more than skin/2 (``max_disp2``: the largest
+        squared displacement since the last build)."""
+        return self._ref is None or max_disp2 > (0.5 * self.skin) ** 2
+
+    def update(self, pos: np.ndarray) -> bool:
+        """Rebuild if some particle moved more than skin/2 since the last build; True if rebuilt."""
+        if self._ref is None or self._ref.shape != pos.shape or self.due(_max_disp2(pos, self._ref, self.period)):
+            self.build(pos)
+            return True
+        return False

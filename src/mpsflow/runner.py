@@ -283,10 +283,10 @@ class _Run:
 
     def sample(self) -> None:
         sim = self.sim
-        vals = sim.probe_values()
         due = [n for n in self.probe_names if self.probe_int[n] is None or sim.time >= self.next_probe[n] - 1e-12]
         if self.probe_names and not due:
             return
+        vals = sim.probe_values()  # only when a probe is due: evaluating them costs more than some steps
         self.series["time"].append(sim.time)
         row = [f"{sim.time:.9g}"]
         for n in self.probe_names:

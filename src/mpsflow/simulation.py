@@ -86,7 +86,7 @@ class ParticleSimulation:
         if len(self._pressure_pts):
             src = self.fluid | self.wall
             pv = iter(weighted_average(self._pressure_pts, self.pos, self.pressure, self.probe_re, src, self.period))
-        fp = self.pos[self.fluid]
+        fp = self.pos.compress(self.fluid, axis=0)  # = pos[fluid]; 2D boolean indexing is ~7x slower
         half = 0.5 * self.l0
         for p in self.probes:
             if p.kind == "pressure":
@@ -97,9 +97,9 @@ class ParticleSimulation:
                     np.sqrt(((fp[:, :-1] - h) ** 2).sum(axis=1)) <= self.l0)
                 out[p.name] = float(fp[near, -1].max() + half) if near.any() else float(self.case.tank.min[-1])
             elif p.kind == "max_speed":
-                out[p.name] = float(np.sqrt((self.vel[self.fluid] ** 2).sum(axis=1)).max())
+                out[p.name] = float(np.sqrt((self.vel.compress(self.fluid, axis=0) ** 2).sum(axis=1)).max())
             elif p.kind == "kinetic_energy":  # per unit depth in 2D: sum m |v|^2 / 2, m = rho0 l0^d
-                out[p.name] = float(0.5 * self.rho0 * self.l0 ** self.dim * (self.vel[self.fluid] ** 2).sum())
+                out[p.name] = float(0.5 * self.rho0 * self.l0 ** self.dim * (self.vel.compress(self.fluid, axis=0) ** 2).sum())
             elif p.kind == "front":
                 ax = 0 if p.axis is None else p.axis
                 out[p.name] = float(fp[:, ax].max() + half)

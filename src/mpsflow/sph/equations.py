@@ -24,8 +24,10 @@ V_j = m_j / rho_j; x_ij = x_i - x_j, v_ij = v_i - v_j. With grad_i W_ij = F(r) x
 need no regularising eta^2; the artificial viscosity keeps its eta^2 = 0.01 h^2.
 
 The pair terms are small inlined functions; :func:`continuity_rate` and
-:func:`momentum_rate` sum them, one pass over the neighbour list each (prange over
-particles, every particle gathers its own sums, so there are no write conflicts).
+:func:`momentum_rate` sum them, one pass over a CSR neighbour list each (prange over
+particles, every particle gathers its own sums, so there are no write conflicts): the
+one-equation reference passes, which the tests hold the simulation's fused passes
+(:func:`start_step`, :func:`wall_state`, :func:`fluid_forces`, see their notes) to.
 Loops are written for 2D and 3D with scalar components (``dim3``: a z component) and
 read a packed state, one row per particle (:func:`pack_state`).
 """
@@ -35,6 +37,7 @@ import numba as nb
 import numpy as np
 
 from ..neighbors import min_image
+from ..walls import reflect_at_box_walls
 from .kernels import kernel_f, kernel_w
 
 FLUID = 0
@@ -213,9 +216,8 @@ def artificial_viscosity_pair(alpha_c0_h, vij_dot_xij, rho_i, rho_j, m_j, r2, et
     """Artificial viscosity, one pair, the coefficient of grad_i W_ij: -m_j Pi_ij with
     Pi_ij = -alpha c0 mu_ij / rho_ij, mu_ij = h v_ij . x_ij / (|x_ij|^2 + eta^2), rho_ij the mean
     density, only for approaching pairs (v_ij . x_ij < 0) (Monaghan 1992, eq 4.1 with beta = 0)."""
-    if vij_dot_xij >= 0.0:
-        return 0.0
-    return 2.0 * m_j * alpha_c0_h * vij_dot_xij / ((r2 + eta2) * (rho_i + rho_j))
+    approach = min(vij_dot_xij, 0.0)  # branch-free: the sign of v_ij . x_ij is a coin toss per pair
+    return 2.0 * m_j * alpha_c0_h * approach / ((r2 + eta2) * (rho_i + rho_j))
 
 
 # ----------------------------------------------------------------------------- the rates
@@ -362,3 +364,289 @@ def drift(pos, vel, rho, drho, kind, dt):
             for a in range(dim):
                 pos[i, a] += dt * vel[i, a]
             rho[i] += dt * drho[i]
+
+
+# ----------------------------------------------------------------------------- fused passes
+# The simulation steps with three passes over fixed-row neighbour lists (neighbors.FixedNeighborList:
+# a fluid row lists fluid and walls, a wall row only fluid), each row gathered by one particle
+# (prange, no write conflicts), the same equations as the one-equation passes above:
+#
+#   start_step     kick v += dt/2 a, continuity + diffusion from the pair factors the last
+#                  fluid_forces pass stored, drift x += dt v, rho += dt D rho/Dt, the wall guard,
+#                  Tait, the packed state, the largest displacement since the neighbour build
+#   wall_state     Adami's wall pressure, density and ghost velocity (solid rows)
+#   fluid_forces   momentum + kick v += dt/2 a; and, at the same x and rho, the factors of the next
+#                  step's continuity: V_j F x_ij per fluid pair, sum_walls V_j F x_ij and the
+#                  density diffusion (which depend on x and rho only, not on v)
+#
+# The continuity equation of step n+1 is evaluated at (x^{n+1}, rho^{n+1}, v^{n+3/2}) and the
+# momentum equation of step n at (x^{n+1}, rho^{n+1}): the kernel, V_j and the diffusion are
+# shared, and only v_ij . (V_j F x_ij) is left to the next step, so each pair's kernel is
+# evaluated once per step instead of twice.
+
+
+@nb.njit(cache=True, inline="always")
+def separation_fast(S, i, j, period, dim3, anyper):
+    """x_i - x_j and its squared length from packed rows; the minimum image only if some axis is periodic."""
+    dx = S[i, 0] - S[j, 0]
+    dy = S[i, 1] - S[j, 1]
+    dz = S[i, 2] - S[j, 2] if dim3 else 0.0
+    if anyper:
+        dx = min_image(dx, period[0])
+        dy = min_image(dy, period[1])
+        if dim3:
+            dz = min_image(dz, period[2])
+    return dx, dy, dz, dx * dx + dy * dy + dz * dz
+
+
+@nb.njit(cache=True, parallel=True)
+def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p, half_dt, dt, rho0, b, gamma,
+               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, ref, period, disp2):
+    """First half of a kick-drift-kick step on the fluid (see the notes above), one pass:
+
+    v^{n+1/2} = v^n + dt/2 a^n; D rho_i/Dt = rho_i sum_j V_j F x_ij . v_ij + D_i (continuity, Monaghan
+    1992, walls at rest; D_i the delta-SPH diffusion, stored by :func:`fluid_forces` at x^n, rho^n);
+    rho^{n+1} = rho^n + dt D rho/Dt; x^{n+1} = x^n + dt v^{n+1/2}; p^{n+1} = F(rho^{n+1}) (Tait,
+    seed eq 44) and the packed fluid rows of ``S``; then the shared wall guard
+    (walls.reflect_at_box_walls). A neighbour's v^{n+1/2} is formed on the fly from ``vel`` and
+    ``acc`` (the same operation as the kick), so that ``vel`` keeps v^n during the pass: v^{n+1/2}
+    goes to the velocity columns of ``S`` only, and :func:`fluid_forces` writes v^{n+1} into ``vel``.
+    Returns (guard corrections, largest squared displacement from ``ref``, the last neighbour build).
+    """
+    nf = fidx.shape[0]
+    dim = pos.shape[1]
+    dim3 = dim == 3
+    V, R = dim, 2 * dim
+    anyper = False
+    for a in range(dim):
+        if period[a] > 0.0:
+            anyper = True
+    for k in nb.prange(nf):
+        i = fidx[k]
+        ux = vel[i, 0] + half_dt * acc[i, 0]
+        uy = vel[i, 1] + half_dt * acc[i, 1]
+        uz = vel[i, 2] + half_dt * acc[i, 2] if dim3 else 0.0
+        s = gw[k, 0] * ux + gw[k, 1] * uy  # walls at rest: v_ij = v_i
+        if dim3:
+            s += gw[k, 2] * uz
+        for q in range(cc[k]):
+            j = cj[k, q]
+            s += cw[k, q, 0] * (ux - (vel[j, 0] + half_dt * acc[j, 0]))
+            s += cw[k, q, 1] * (uy - (vel[j, 1] + half_dt * acc[j, 1]))
+            if dim3:
+                s += cw[k, q, 2] * (uz - (vel[j, 2] + half_dt * acc[j, 2]))
+        r = rho[i] * s + dd[k]
+        drho[i] = r
+        rho_i = rho[i] + dt * r
+        rho[i] = rho_i
+        pi = tait_pressure(rho_i, rho0, b, gamma)
+        p[i] = pi
+        ir = 1.0 / rho_i
+        inv_rho[i] = ir
+        S[i, V] = ux
+        S[i, V + 1] = uy
+        if dim3:
+            S[i, V + 2] = uz
+        d2 = 0.0
+        for a in range(dim):
+            x = pos[i, a] + dt * S[i, V + a]
+            pos[i, a] = x
+            S[i, a] = x
+            d = min_image(x - ref[i, a], period[a]) if anyper else x - ref[i, a]
+            d2 += d * d
+        S[i, R] = rho_i
+        S[i, R + 1] = ir
+        S[i, R + 2] = pi
+        S[i, R + 3] = 1.0
+        disp2[k] = d2
+    count = reflect_at_box_walls(pos, S[:, V:V + dim], fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution)
+    if count:  # a particle was put back on a wall face: its packed position and displacement anew
+        for k in range(nf):
+            i = fidx[k]
+            d2 = 0.0
+            for a in range(dim):
+                S[i, a] = pos[i, a]
+                d = min_image(pos[i, a] - ref[i, a], period[a]) if anyper else pos[i, a] - ref[i, a]
+                d2 += d * d
+            disp2[k] = d2
+    m = 0.0
+    for k in range(nf):
+        if disp2[k] > m:
+            m = disp2[k]
+    return count, m
+
+
+@nb.njit(cache=True, parallel=True)
+def wall_state(S, sidx, kind, nbr, cnt, kernel, h, sig, gravity, rho0, b, gamma, period, p, rho, vwall):
+    """:func:`adami_wall_state` (Adami, Hu & Adams 2012, eqs 22, 27, 28) on the solid rows ``sidx``
+    of a fixed-row list (a solid row lists fluid neighbours only)."""
+    n, width = S.shape
+    dim = (width - 4) // 2
+    dim3 = dim == 3
+    inv_h = 1.0 / h
+    r2cut = 4.0 * h * h
+    gx, gy = gravity[0], gravity[1]
+    gz = gravity[2] if dim3 else 0.0
+    V, R = dim, 2 * dim
+    anyper = False
+    for a in range(dim):
+        if period[a] > 0.0:
+            anyper = True
+    for k in nb.prange(sidx.shape[0]):
+        w = sidx[k]
+        sw = 0.0
+        sp = 0.0
+        svx = 0.0
+        svy = 0.0
+        svz = 0.0
+        for q in range(cnt[w]):
+            f = nbr[w, q]
+            if kind[f] != FLUID:
+                continue
+            dx, dy, dz, r2 = separation_fast(S, w, f, period, dim3, anyper)
+            if r2 >= r2cut:
+                continue
+            wk = kernel_w(kernel, np.sqrt(r2), inv_h, sig)
+            sw += wk
+            sp += (S[f, R + 2] + S[f, R] * (gx * dx + gy * dy + gz * dz)) * wk
+            svx += S[f, V] * wk
+            svy += S[f, V + 1] * wk
+            if dim3:
+                svz += S[f, V + 2] * wk
+        if sw > 0.0:
+            pw = sp / sw
+            if pw < 0.0:
+                pw = 0.0  # walls push, never pull: a free surface may leave a wall
+            rw = tait_density(pw, rho0, b, gamma)
+            inv = 1.0 / sw
+            vwall[w, 0] = -svx * inv
+            vwall[w, 1] = -svy * inv
+            if dim3:
+                vwall[w, 2] = -svz * inv
+        else:
+            pw = 0.0
+            rw = rho0
+            for a in range(dim):
+                vwall[w, a] = 0.0
+        p[w] = pw
+        rho[w] = rw
+        for a in range(dim):
+            S[w, V + a] = vwall[w, a]
+        S[w, R] = rw
+        S[w, R + 1] = 1.0 / rho0  # volume m / rho0 = l0^dim: the wall lattice does not compress
+        S[w, R + 2] = pw
+
+
+@nb.njit(cache=True, parallel=True)
+def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, alpha, wall_viscous, delta,
+                 fourtakas, period, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2):
+    """The fluid rows' pass at (x^{n+1}, rho^{n+1}), one kernel evaluation per pair:
+
+    * with ``momentum``: the acceleration (:func:`momentum_rate`: pressure gradient, Monaghan 1992;
+      laminar viscosity, Morris, Fox & Zhu 1997; artificial viscosity, Monaghan 1992; gravity),
+      then the closing kick v += dt/2 a (``half_dt``; 0 at the start), a2[k] = |a_i|^2 and
+      v2[k] = |v_i|^2 after the kick;
+    * always: the factors of the continuity equation (Monaghan 1992) at this x and rho, for
+      :func:`start_step`: cw[k, c] = V_j F x_ij for the fluid neighbours cj[k, c] (cc[k] of
+      them), gw[k] = sum over wall neighbours of V_j F x_ij, and dd[k] = the density diffusion
+      2 delta h c0 sum_j V_j (rho_j - rho_i - rho^H_ji) F (Molteni & Colagrossi 2009; Fourtakas
+      et al. 2019 with ``fourtakas``; ``delta`` = 0: off).
+
+    Row k of the outputs belongs to fluid particle i = fidx[k].
+    """
+    n, width = S.shape
+    dim = (width - 4) // 2
+    dim3 = dim == 3
+    V, R = dim, 2 * dim
+    inv_h = 1.0 / h
+    r2cut = 4.0 * h * h
+    eta2 = 0.01 * h * h
+    ach = alpha * c0 * h
+    wall_nu = 1.0 if wall_viscous else 0.0
+    two_delta_hc0 = 2.0 * delta * h * c0
+    hydro = rho0 / (c0 * c0) if fourtakas else 0.0
+    gx, gy = gravity[0], gravity[1]
+    gz = gravity[2] if dim3 else 0.0
+    anyper = False
+    for a in range(dim):
+        if period[a] > 0.0:
+            anyper = True
+    for k in nb.prange(fidx.shape[0]):
+        i = fidx[k]
+        ux, uy = S[i, V], S[i, V + 1]
+        uz = S[i, V + 2] if dim3 else 0.0
+        rho_i = S[i, R]
+        ir_i = S[i, R + 1]
+        p_i = S[i, R + 2]
+        p_iw = p_i if p_i > 0.0 else 0.0
+        ax = 0.0
+        ay = 0.0
+        az = 0.0
+        wx = 0.0
+        wy = 0.0
+        wz = 0.0
+        ddi = 0.0
+        c = 0
+        for q in range(cnt[i]):
+            j = nbr[i, q]
+            dx, dy, dz, r2 = separation_fast(S, i, j, period, dim3, anyper)
+            if r2 >= r2cut or r2 == 0.0:
+                continue
+            f = kernel_f(kernel, np.sqrt(r2), inv_h, sig)
+            isf = S[j, R + 3]
+            ir_j = S[j, R + 1]
+            vol_j = m * ir_j
+            vf = vol_j * f
+            if isf > 0.0:
+                cj[k, c] = j
+                cw[k, c, 0] = vf * dx
+                cw[k, c, 1] = vf * dy
+                if dim3:
+                    cw[k, c, 2] = vf * dz
+                c += 1
+                # rho^H_j - rho^H_i with g . (x_j - x_i) = -g . x_ij
+                dji = S[j, R] - rho_i + hydro * (gx * dx + gy * dy + gz * dz)
+                ddi += density_diffusion_pair(dji, vol_j, f)
+            else:
+                wx += vf * dx
+                wy += vf * dy
+                wz += vf * dz
+            if momentum:
+                vjx, vjy = S[j, V], S[j, V + 1]  # fluid: v_j; wall: the no-slip ghost velocity
+                vjz = S[j, V + 2] if dim3 else 0.0
+                cg = pressure_pair(p_i if isf > 0.0 else p_iw, S[j, R + 2], ir_i, ir_j, m)
+                if alpha > 0.0:
+                    vx = (ux - isf * vjx) * dx + (uy - isf * vjy) * dy + (uz - isf * vjz) * dz  # walls at rest
+                    cg += artificial_viscosity_pair(ach, vx, rho_i, S[j, R], m, r2, eta2)
+                cg *= f
+                ax += cg * dx
+                ay += cg * dy
+                az += cg * dz
+                if nu > 0.0:
+                    cv = morris_viscosity_pair(nu, ir_i, ir_j, m, f) * (1.0 if isf > 0.0 else wall_nu)
+                    ax += cv * (ux - vjx)
+                    ay += cv * (uy - vjy)
+                    az += cv * (uz - vjz)
+        cc[k] = c
+        gw[k, 0] = wx
+        gw[k, 1] = wy
+        if dim3:
+            gw[k, 2] = wz
+        dd[k] = two_delta_hc0 * ddi
+        if momentum:
+            ax += gravity[0]
+            ay += gravity[1]
+            acc[i, 0] = ax
+            acc[i, 1] = ay
+            s2 = ax * ax + ay * ay
+            if dim3:
+                az += gravity[2]
+                acc[i, 2] = az
+                s2 += az * az
+            a2[k] = s2
+            v2s = 0.0
+            for a in range(dim):
+                if half_dt != 0.0:  # v^{n+1} = v^{n+1/2} + dt/2 a^{n+1}, v^{n+1/2} from the packed row
+                    vel[i, a] = S[i, V + a] + half_dt * acc[i, a]
+                v2s += vel[i, a] * vel[i, a]
+            v2[k] = v2s

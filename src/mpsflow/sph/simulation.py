@@ -6,13 +6,14 @@ continuity and the momentum equation are each evaluated once per step, and the
 acceleration at the end of a step is the one at the start of the next:
 
     v^{n+1/2} = v^n + dt/2 a^n
-    rho^{n+1} = rho^n + dt (D rho/Dt)(x^n, v^{n+1/2})                 (equations.continuity_rate)
+    rho^{n+1} = rho^n + dt (D rho/Dt)(x^n, v^{n+1/2})
     x^{n+1}   = x^n + dt v^{n+1/2}
-    p^{n+1}   = F(rho^{n+1}) on the fluid (Tait); walls: p_w, rho_w, ghost velocity from the
-                fluid at x^{n+1} (Adami, Hu & Adams 2012)              (equations.adami_wall_state)
+    p^{n+1}   = F(rho^{n+1}) on the fluid (Tait)                       (these four: equations.start_step)
+    walls: p_w, rho_w, ghost velocity from the fluid at x^{n+1}
+                (Adami, Hu & Adams 2012)                               (equations.wall_state)
     a^{n+1}   = a(x^{n+1}, rho^{n+1}, p^{n+1}; v^{n+1/2} in the viscous terms)
-                                                                       (equations.momentum_rate)
-    v^{n+1}   = v^{n+1/2} + dt/2 a^{n+1}
+    v^{n+1}   = v^{n+1/2} + dt/2 a^{n+1}                               (these two: equations.fluid_forces,
+                which also leaves the kernel factors of the next step's continuity equation)
 
 dt = min(cfl_acoustic h / c0, cfl_force sqrt(h / max|a|), cfl_viscous h^2 / nu,
 time.courant l0 / max|v|, time.dt_max). Wall and dummy particles are the same
@@ -22,13 +23,61 @@ from __future__ import annotations
 
 import math
 import time as _time
+from types import SimpleNamespace
 
+import numba as nb
 import numpy as np
 
 from ..errors import CaseError, SimulationError
+from ..neighbors import FixedNeighborList
 from ..simulation import ParticleSimulation
 from . import equations as eq
 from .kernels import KERNELS, sigma
+
+
+def _row_capacity(dim: int, reach: float) -> int:
+    """Neighbour-row capacity for a list radius of ``reach`` spacings: the lattice count with room
+    for compression (the list grows when a row overflows)."""
+    vol = math.pi * reach ** 2 if dim == 2 else 4.0 / 3.0 * math.pi * reach ** 3
+    return int(1.25 * vol) + 8
+
+
+@nb.njit(cache=True)
+def _state_ok(pos, vel, p, rho, fluid, lo, hi, period, tank_lo, tank_hi, tank_hi_closed, obs_lo, obs_hi, tol, rho0,
+              n_fluid0):
+    """True when none of the conditions of ParticleSimulation.check() and WCSPHSimulation.check()
+    holds: a non-finite position, velocity or pressure, a particle outside the domain, a changed
+    fluid count, a fluid particle beyond a wall face or inside an obstacle (leaked()), a fluid
+    density outside 0.7-1.3 rho0. One pass instead of some twenty numpy passes."""
+    n, dim = pos.shape
+    nfl = 0
+    for i in range(n):  # serial: a few microseconds, and no thread barrier per step
+        b = not math.isfinite(p[i])
+        for a in range(dim):
+            x = pos[i, a]
+            if not (math.isfinite(x) and math.isfinite(vel[i, a])):
+                b = True
+            elif period[a] == 0.0 and (x < lo[a] or x > hi[a]):
+                b = True
+        if fluid[i]:
+            nfl += 1
+            for a in range(dim):
+                if period[a] == 0.0:
+                    if pos[i, a] < tank_lo[a] - tol or (tank_hi_closed[a] and pos[i, a] > tank_hi[a] + tol):
+                        b = True
+            for k in range(obs_lo.shape[0]):
+                inside = True
+                for a in range(dim):
+                    if not (pos[i, a] > obs_lo[k, a] + tol and pos[i, a] < obs_hi[k, a] - tol):
+                        inside = False
+                if inside:
+                    b = True
+            r = rho[i] / rho0
+            if not (math.isfinite(r) and r >= 0.7 and r <= 1.3):
+                b = True
+        if b:
+            return False
+    return nfl == n_fluid0
 
 
 class WCSPHSimulation(ParticleSimulation):
@@ -45,9 +94,16 @@ class WCSPHSimulation(ParticleSimulation):
                 "raise tank.dummy_layers or lower the ratio")
         super().__init__(case, cutoff=2.0 * self.h)
         self.sph = s
-        # Adami walls: every wall and dummy particle extrapolates its state from the fluid
+        # Adami walls: every wall and dummy particle extrapolates its state from the fluid. The
+        # passes read fixed-row lists (the shared list's cells, skin and rebuild rule): a fluid
+        # row lists fluid and walls, a wall or dummy row only the fluid it extrapolates from.
         self.kind_i8 = self.kind.astype(np.int8)
-        self.nlist.build(self.pos, active=np.ones(self.n, np.bool_))
+        shared = self.nlist
+        self.nlist = FixedNeighborList(shared.lo, shared.hi, shared.cutoff, shared.skin, shared.period,
+                                       _row_capacity(self.dim, (shared.cutoff + shared.skin) / l0))
+        self.nlist.build(self.pos, full=self.fluid)
+        self.fidx = np.flatnonzero(self.fluid)
+        self.sidx = np.flatnonzero(~self.fluid)
         self.kernel = KERNELS[s.kernel]
         self.sig = sigma(self.kernel, self.dim, self.h)
         self.mass = self.rho0 * l0 ** self.dim
@@ -74,7 +130,17 @@ class WCSPHSimulation(ParticleSimulation):
         self.max_mach = 0.0
         self.dt_limits: dict[str, float] = {}
         self.dt_counts: dict[str, int] = {}
-        self.timers = {"neighbors": 0.0, "continuity": 0.0, "walls": 0.0, "momentum": 0.0, "integrate": 0.0}
+        self.timers = {"neighbors": 0.0, "continuity": 0.0, "walls": 0.0, "momentum": 0.0}
+        # per-step work arrays: the continuity factors fluid_forces leaves for the next step (valid
+        # for the state at ``at``), the squared |a|, |v| and displacements of the fluid rows. A plain
+        # namespace, so checkpoints leave them out (they are recomputed from the packed state S).
+        self._work = SimpleNamespace(at=None, vmax_at=None, vmax=0.0)
+        t = case.tank
+        self._check_arrays = SimpleNamespace(  # what the shared check() and leaked() test, as arrays
+            tank_lo=np.array(t.min, float), tank_hi=np.array(t.max, float),
+            tank_hi_closed=np.array([not (t.open_top and a == self.dim - 1) for a in range(self.dim)], np.bool_),
+            obs_lo=np.array([o.min for o in case.obstacle], float).reshape(-1, self.dim),
+            obs_hi=np.array([o.max for o in case.obstacle], float).reshape(-1, self.dim))
         self.acceleration()  # the walls' state and the rates of the start (the first frame shows wall pressures)
 
     # ------------------------------------------------------------------ set-up
@@ -122,39 +188,57 @@ class WCSPHSimulation(ParticleSimulation):
         eq.equation_of_state(self.rho, self.pressure, self.inv_rho, self.kind_i8, self.rho0, self.B, self.gamma)
 
     # ------------------------------------------------------------------ rates
-    def _neighbors(self):
-        t = _time.perf_counter()
-        self.nlist.update(self.pos)
-        self.timers["neighbors"] += _time.perf_counter() - t
-        return self.nlist.ptr, self.nlist.idx
+    def _work_arrays(self):
+        """The work arrays, (re)allocated for the current neighbour-row capacity."""
+        w = self._work
+        nf, cap = self.fidx.shape[0], self.nlist.nbr.shape[1]
+        if getattr(w, "cj", None) is None or w.cj.shape != (nf, cap):
+            w.cj = np.zeros((nf, cap), np.int32)
+            w.cw = np.zeros((nf, cap, self.dim))
+            w.cc = np.zeros(nf, np.int32)
+            w.gw = np.zeros((nf, self.dim))
+            w.dd = np.zeros(nf)
+            w.a2 = np.zeros(nf)
+            w.v2 = np.zeros(nf)
+            w.disp2 = np.zeros(nf)
+            w.at = None
+        return w
 
-    def density_rate(self) -> None:
-        """D rho/Dt of the fluid at the current positions and velocities (walls as last extrapolated)."""
+    def _fluid_forces(self, momentum: bool, half_dt: float) -> None:
         s = self.sph
-        ptr, idx = self._neighbors()
-        t = _time.perf_counter()
-        eq.pack_state(self.S, self.pos, self.vel, self.rho, self.inv_rho, self.pressure, self.kind_i8)
-        eq.continuity_rate(self.S, self.kind_i8, ptr, idx, self.kernel, self.h, self.sig, self.mass, self.gravity,
-                           self.rho0, self.c0, s.delta if s.density_diffusion != "none" else 0.0,
-                           s.density_diffusion == "fourtakas", self.period, self.drho)
-        self.timers["continuity"] += _time.perf_counter() - t
+        w = self._work_arrays()
+        nl = self.nlist
+        if self.acc is None:
+            self.acc = np.zeros_like(self.pos)
+        eq.fluid_forces(self.S, self.fidx, nl.nbr, nl.cnt, self.kernel, self.h, self.sig, self.mass, self.gravity,
+                        self.rho0, self.c0, self.nu, s.artificial_viscosity, s.wall == "no_slip",
+                        s.delta if s.density_diffusion != "none" else 0.0, s.density_diffusion == "fourtakas",
+                        self.period, momentum, half_dt, self.acc, self.vel, w.cj, w.cw, w.cc, w.gw, w.dd, w.a2, w.v2)
+        w.at = (self.step_count, self.time)
+        if momentum:
+            nf = self.fidx.shape[0]
+            self.amax = math.sqrt(w.a2.max()) if nf else 0.0
+            w.vmax = math.sqrt(w.v2.max()) if nf else 0.0
+            w.vmax_at = w.at
+
+    def _wall_state(self) -> None:
+        nl = self.nlist
+        eq.wall_state(self.S, self.sidx, self.kind_i8, nl.nbr, nl.cnt, self.kernel, self.h, self.sig, self.gravity,
+                      self.rho0, self.B, self.gamma, self.period, self.pressure, self.rho, self.vwall)
 
     def acceleration(self) -> None:
-        """Pressure from the density (Tait), the wall state (Adami), then the fluid's acceleration."""
-        s = self.sph
-        ptr, idx = self._neighbors()
+        """Pressure from the density (Tait), the wall state (Adami), then the fluid's acceleration
+        (and the factors of the next continuity evaluation) at the current state."""
+        t0 = _time.perf_counter()
+        self.nlist.update(self.pos)
         t1 = _time.perf_counter()
         eq.equation_of_state(self.rho, self.pressure, self.inv_rho, self.kind_i8, self.rho0, self.B, self.gamma)
         eq.pack_state(self.S, self.pos, self.vel, self.rho, self.inv_rho, self.pressure, self.kind_i8)
-        eq.adami_wall_state(self.S, self.kind_i8, ptr, idx, self.kernel, self.h, self.sig, self.gravity, self.rho0,
-                            self.B, self.gamma, self.period, self.pressure, self.rho, self.vwall)
+        self._wall_state()
         t2 = _time.perf_counter()
-        if self.acc is None:
-            self.acc = np.zeros_like(self.pos)
-        eq.momentum_rate(self.S, self.kind_i8, ptr, idx, self.kernel, self.h, self.sig, self.mass, self.gravity,
-                         self.c0, self.nu, s.artificial_viscosity, s.wall == "no_slip", self.period, self.acc)
-        self.amax = eq.max_norm(self.acc, self.kind_i8)
+        self._fluid_forces(True, 0.0)
         t3 = _time.perf_counter()
+        self.timers["neighbors"] += t1 - t0
         self.timers["walls"] += t2 - t1
         self.timers["momentum"] += t3 - t2
 
@@ -168,7 +252,7 @@ class WCSPHSimulation(ParticleSimulation):
             lim["force"] = s.cfl_force * math.sqrt(self.h / self.amax)
         if self.nu > 0:
             lim["viscous"] = s.cfl_viscous * self.h * self.h / self.nu
-        v = eq.max_norm(self.vel, self.kind_i8)
+        v = self._max_speed()
         tc = self.case.time
         lim["dt_max"] = tc.dt_max
         if v > 0:
@@ -178,6 +262,13 @@ class WCSPHSimulation(ParticleSimulation):
         self.dt_counts[name] = self.dt_counts.get(name, 0) + 1
         return lim[name]
 
+    def _max_speed(self) -> float:
+        """Largest fluid speed: the one the last step's closing kick measured, if the state is still that one."""
+        w = self._work
+        if w.vmax_at is not None and w.vmax_at == (self.step_count, self.time):
+            return w.vmax
+        return float(eq.max_norm(self.vel, self.kind_i8))
+
     def step(self, dt):
         if self.acc is None:
             self.acceleration()
@@ -186,29 +277,57 @@ class WCSPHSimulation(ParticleSimulation):
                 f"case key 'time.dt' = {self.case.time.dt!r}: above twice the acoustic limit "
                 f"{self.sph.cfl_acoustic:g} h / c0 = {self.sph.cfl_acoustic * self.h / self.c0:.3g} s of WCSPH; "
                 "use time.dt = 'auto'")
-        k = self.kind_i8
-        t = _time.perf_counter()
-        eq.kick(self.vel, self.acc, k, 0.5 * dt)
-        self.timers["integrate"] += _time.perf_counter() - t
-        self.density_rate()
-        t = _time.perf_counter()
-        eq.drift(self.pos, self.vel, self.rho, self.drho, k, dt)
-        self.walls.apply(self.pos, self.vel, self.fluid)  # a guard only: Adami walls should never need it
-        self.timers["integrate"] += _time.perf_counter() - t
-        self.acceleration()
-        t = _time.perf_counter()
-        eq.kick(self.vel, self.acc, k, 0.5 * dt)
-        self.timers["integrate"] += _time.perf_counter() - t
+        w = self._work_arrays()
+        if w.at != (self.step_count, self.time):  # e.g. after a checkpoint restore: from the packed state
+            self._fluid_forces(False, 0.0)
+        nl, g = self.nlist, self.walls
+        t0 = _time.perf_counter()
+        # kick, continuity, drift, wall guard, Tait, packed fluid rows (equations.start_step)
+        count, disp2 = eq.start_step(self.S, self.fidx, w.cj, w.cw, w.cc, w.gw, w.dd, self.pos, self.vel, self.acc,
+                                     self.rho, self.drho, self.inv_rho, self.pressure, 0.5 * dt, dt, self.rho0, self.B,
+                                     self.gamma, self.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
+                                     g.restitution, nl._ref, self.period, w.disp2)
+        g.count += int(count)  # a guard only: Adami walls should never need it
+        t1 = _time.perf_counter()
+        if nl.due(disp2):
+            nl.build(self.pos)
+            w = self._work_arrays()
+        t2 = _time.perf_counter()
+        self._wall_state()
+        t3 = _time.perf_counter()
         self.time += dt
         self.step_count += 1
-        v = eq.max_norm(self.vel, k)
+        self._fluid_forces(True, 0.5 * dt)  # momentum, closing kick, the next step's continuity factors
+        t4 = _time.perf_counter()
+        tm = self.timers
+        tm["continuity"] += t1 - t0
+        tm["neighbors"] += t2 - t1
+        tm["walls"] += t3 - t2
+        tm["momentum"] += t4 - t3
+        v = w.vmax
         self.max_mach = max(self.max_mach, v / self.c0)
         self.max_courant = max(self.max_courant, v * dt / self.l0)
         return {}
 
+    def check_courant(self, dt: float) -> None:
+        """The shared blow-up guard, from the speed the step measured while the state is unchanged."""
+        w = self._work
+        if w.vmax_at is not None and w.vmax_at == (self.step_count, self.time):
+            limit = getattr(self.case.time, "courant_limit", self.courant_limit)
+            if w.vmax * dt / self.l0 <= limit:
+                return
+        super().check_courant(dt)
+
     def check(self) -> None:
         """The shared checks, then the density: a fluid density off by more than 30% means the
-        weakly-compressible model has broken down (Mach far above 0.1, or an instability)."""
+        weakly-compressible model has broken down (Mach far above 0.1, or an instability).
+        One compiled scan looks for any of these; only when it finds one do the shared checks
+        run (and say which)."""
+        c = self._check_arrays
+        if _state_ok(self.pos, self.vel, self.pressure, self.rho, self.fluid, self.lo, self.hi, self.period,
+                     c.tank_lo, c.tank_hi, c.tank_hi_closed, c.obs_lo, c.obs_hi, 0.5 * self.l0, self.rho0,
+                     self.n_fluid0):
+            return
         super().check()
         r = self.rho[self.fluid] / self.rho0
         bad = ~np.isfinite(r) | (r < 0.7) | (r > 1.3)
