@@ -33,6 +33,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", metavar="DIR",
                    help="continue the run in DIR from its checkpoint.h5 (the case is DIR/case.toml)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
+    b = sub.add_parser("bench", help="speed benchmark of the MPS step (sizes 5k..1.3M in 2D, 30k..300k in 3D)")
+    b.add_argument("--quick", action="store_true", help="the smallest sizes, few steps (under two minutes)")
+    b.add_argument("--json", default="runs/bench/bench.json", help="where to write the results")
+    b.add_argument("--only", nargs="*", default=None, help="size labels to run, e.g. '2D 5k' '3D 30k'")
     return p
 
 
@@ -55,6 +59,11 @@ def main(argv=None) -> int:
             for name, desc in list_cases():
                 print(f"{name:24s} {desc}")
             return 0
+        if args.command == "bench":
+            from .bench import main as bench_main
+
+            return bench_main((["--quick"] if args.quick else []) + ["--json", args.json]
+                              + (["--only", *args.only] if args.only is not None else []))
         from .runner import RunInterrupted, load_input, resume, run
 
         progress = False if args.quiet else None
