@@ -24,7 +24,9 @@ validate: $(STAMP)
 	$(BIN)/python -c "from mpsflow.sph.study import run_study; run_study('runs/validate/mps-vs-sph')"
 
 bench: $(STAMP)
+	$(BIN)/mpsflow bench --quick
 	$(BIN)/python benchmarks/bench_ppe.py --quick
+	$(BIN)/python benchmarks/bench_sph.py --quick
 	$(BIN)/python benchmarks/bench_shell.py --quick
 
 clean:
