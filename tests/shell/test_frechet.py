@@ -111,3 +111,21 @@ def test_projected_linearisation_is_definite(rng):
     K0e = op.stiffness_matrix(m.X, project=False).toarray()
     K0p = op.stiffness_matrix(m.X, project=True).toarray()
     assert np.abs(K0e - K0p).max() < 1e-12 * np.abs(K0e).max()
+
+
+def test_dihedral_gradient_matches_dihedral_angle():
+    """The scalar gradient-only hinge kernel (Gauss-Newton assembly) = dihedral_angle."""
+    from mpsflow.shell.forces import dihedral_angle, dihedral_gradient
+    from numba import njit
+
+    @njit
+    def grad_only(x, g):
+        return dihedral_gradient(x, 0, 1, 2, 3, g)
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        x = rng.standard_normal((4, 3))
+        g1, g2 = np.empty(12), np.empty(12)
+        t1 = dihedral_angle(x[0], x[1], x[2], x[3], False, g1, np.zeros((12, 12)), np.empty((4, 9, 9)))
+        t2 = grad_only(x, g2)
+        assert abs(t1 - t2) <= 1e-14 and np.abs(g1 - g2).max() <= 1e-12 * np.abs(g1).max()

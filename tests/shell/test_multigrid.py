@@ -33,8 +33,8 @@ def _constraints(n, rng):
 
 def test_sparse_cholesky_solves():
     op, A, rng = _operator()
-    ch = SparseCholesky(A.indptr, A.indices, A.shape[0])
-    assert ch.factor(A.data)
+    ch = SparseCholesky(op.pattern.vptr, op.pattern.vcols, op.n)
+    assert ch.factor(A.data.ravel())
     b = rng.standard_normal(A.shape[0])
     x = ch.solve(b, np.empty_like(b))
     assert np.linalg.norm(A @ x - b) <= 1e-10 * np.linalg.norm(b)
@@ -46,7 +46,7 @@ def test_vcycle_is_spd_on_the_filtered_system():
     cons = _constraints(n, rng)
     mg = Multigrid(op.pattern, coarse_max=10)
     assert len(mg.levels) >= 2  # three levels at least
-    mg.update(A.data, cons.kind, cons.normal)
+    mg.update(A.data.ravel(), cons.kind, cons.normal)
     B = np.empty((3 * n, 3 * n))
     e = np.zeros(3 * n)
     for j in range(3 * n):
@@ -70,7 +70,7 @@ def test_multigrid_pcg_matches_jacobi_pcg_with_constraints():
     cons.z[10:14] = 1e-3 * cons.normal[10:14]
     b = rng.standard_normal(3 * n) * 1e-4
     p = op.pattern
-    args = (p.vptr, p.vcols, A.data, b, cons.z.ravel().copy(), cons.kind, cons.normal, p.diag_base, p.rowlen,
+    args = (p.vptr, p.vcols, A.data.ravel(), b, cons.z.ravel().copy(), cons.kind, cons.normal, p.diag_base,
             1e-10, 5000, np.zeros(3 * n))
     xj, itj, _ = pcg_filtered(*args)
     mg = Multigrid(op.pattern, coarse_max=100)

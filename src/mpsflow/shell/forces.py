@@ -92,23 +92,22 @@ def _sym2_psd(a, b, c):
     return max(a, 0.0), 0.0, max(c, 0.0)
 
 
-@njit(cache=True)
-def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo, F, B, CB):
+@njit(cache=True, inline="always")
+def stvk_element(xs, g, area, mu, lam, project, grad, G, F, B, CB):
     """St Venant-Kirchhoff membrane triangle (stretch + shear).
 
     xs (3,3) vertex positions, g (3,2) rest shape gradients, mu/lam plane-stress
     Lamé parameters already multiplied by the thickness. Writes the energy
-    gradient K_e = dW/dx (9,), the material part of the Fréchet derivative
-    Hmat = A B^T C B (9,9) and the geometric part Hgeo = A (g_i.S g_j) I (9,9)
-    (dK/du = Hmat + Hgeo, seed eqs 3, 6). ``project`` replaces the second
-    Piola-Kirchhoff stress S by its PSD part in Hgeo (definite linearisation for
-    compressed cloth). ``F`` (3,2), ``B`` and ``CB`` (3,3,3) are scratch arrays.
-    Returns the energy W."""
-    F[:, :] = 0.0
-    for i in range(3):
-        for a in range(3):
-            F[a, 0] += xs[i, a] * g[i, 0]
-            F[a, 1] += xs[i, a] * g[i, 1]
+    gradient K_e = dW/dx (9,), the strain Jacobian B (3,3,3) (B[i, k, a]: Voigt
+    strain k (E00, E11, 2E01) by x_i,a), CB = A C B and the coefficients
+    G_ij = A g_i.S g_j (3,3). The Fréchet derivative is dK/du = Hmat + Hgeo with the
+    material part Hmat_ij = B_i^T CB_j (:func:`material_block`) and the geometric
+    part Hgeo = G (x) I3 (seed eqs 3, 6). ``project`` replaces the second
+    Piola-Kirchhoff stress S by its PSD part in G (definite linearisation for
+    compressed cloth). ``F`` (3,2) is scratch. Returns the energy W."""
+    for a in range(3):
+        F[a, 0] = xs[0, a] * g[0, 0] + xs[1, a] * g[1, 0] + xs[2, a] * g[2, 0]
+        F[a, 1] = xs[0, a] * g[0, 1] + xs[1, a] * g[1, 1] + xs[2, a] * g[2, 1]
     E00 = 0.5 * (F[0, 0] * F[0, 0] + F[1, 0] * F[1, 0] + F[2, 0] * F[2, 0] - 1.0)
     E11 = 0.5 * (F[0, 1] * F[0, 1] + F[1, 1] * F[1, 1] + F[2, 1] * F[2, 1] - 1.0)
     E01 = 0.5 * (F[0, 0] * F[0, 1] + F[1, 0] * F[1, 1] + F[2, 0] * F[2, 1])
@@ -117,7 +116,6 @@ def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo, F, B, CB):
     S11 = 2.0 * mu * E11 + lam * tr
     S01 = 2.0 * mu * E01
     W = area * (mu * (E00 * E00 + E11 * E11 + 2.0 * E01 * E01) + 0.5 * lam * tr * tr)
-    # strain Jacobian B_i (Voigt rows E00, E11, 2E01) and C*B_i
     c0 = lam + 2.0 * mu
     for i in range(3):
         for a in range(3):
@@ -127,9 +125,9 @@ def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo, F, B, CB):
             B[i, 0, a] = b0
             B[i, 1, a] = b1
             B[i, 2, a] = b2
-            CB[i, 0, a] = c0 * b0 + lam * b1
-            CB[i, 1, a] = lam * b0 + c0 * b1
-            CB[i, 2, a] = mu * b2
+            CB[i, 0, a] = area * (c0 * b0 + lam * b1)
+            CB[i, 1, a] = area * (lam * b0 + c0 * b1)
+            CB[i, 2, a] = area * mu * b2
     # gradient: A F S g_i
     for i in range(3):
         s0 = S00 * g[i, 0] + S01 * g[i, 1]
@@ -139,16 +137,18 @@ def stvk_element(xs, g, area, mu, lam, project, grad, Hmat, Hgeo, F, B, CB):
     if project:
         S00, S01, S11 = _sym2_psd(S00, S01, S11)
     for i in range(3):
-        for j in range(3):
+        for j in range(i, 3):
             gsg = area * (g[i, 0] * (S00 * g[j, 0] + S01 * g[j, 1]) + g[i, 1] * (S01 * g[j, 0] + S11 * g[j, 1]))
-            for a in range(3):
-                for b in range(3):
-                    h = 0.0
-                    for k in range(3):
-                        h += B[i, k, a] * CB[j, k, b]
-                    Hmat[3 * i + a, 3 * j + b] = area * h
-                    Hgeo[3 * i + a, 3 * j + b] = gsg if a == b else 0.0
+            G[i, j] = gsg
+            G[j, i] = gsg
     return W
+
+
+@njit(cache=True, inline="always")
+def material_block(B, CB, i, j, a, b):
+    """Entry (a, b) of the 3x3 block (i, j) of the membrane material stiffness
+    Hmat = A B^T C B (seed eq 6): B_i[:, a] . CB_j[:, b]."""
+    return B[i, 0, a] * CB[j, 0, b] + B[i, 1, a] * CB[j, 1, b] + B[i, 2, a] * CB[j, 2, b]
 
 
 # ---------------------------------------------------------------- bending
@@ -280,6 +280,56 @@ def dihedral_angle(x0, x1, x2, x3, want_hess, grad, hess, work):
                     s += Hq[3 * I + i, 3 * J + j]
                 hess[i, 3 + 3 * J + j] = -s
                 hess[3 + 3 * J + j, i] = -s
+    return theta
+
+
+@njit(cache=True, inline="always")
+def dihedral_gradient(x, i0, i1, i2, i3, grad):
+    """Signed dihedral angle theta of the hinge (x[i0],x[i1] | x[i2] | x[i3]) and its
+    gradient (12,): the formula of :func:`dihedral_angle` (theta = atan2(y, z),
+    y = -|e| det(e,a,b), z = (e.a)(e.b) - (e.e)(a.b)) without the Hessian, in
+    scalars read straight from the position array x (N,3)."""
+    e0, e1, e2 = x[i1, 0] - x[i0, 0], x[i1, 1] - x[i0, 1], x[i1, 2] - x[i0, 2]
+    a0, a1, a2 = x[i2, 0] - x[i0, 0], x[i2, 1] - x[i0, 1], x[i2, 2] - x[i0, 2]
+    b0, b1, b2 = x[i3, 0] - x[i0, 0], x[i3, 1] - x[i0, 1], x[i3, 2] - x[i0, 2]
+    ea = e0 * a0 + e1 * a1 + e2 * a2
+    eb = e0 * b0 + e1 * b1 + e2 * b2
+    ee = e0 * e0 + e1 * e1 + e2 * e2
+    ab = a0 * b0 + a1 * b1 + a2 * b2
+    z = ea * eb - ee * ab
+    # gradients of d = det(e,a,b): a x b, b x e, e x a
+    de0, de1, de2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
+    da0, da1, da2 = b1 * e2 - b2 * e1, b2 * e0 - b0 * e2, b0 * e1 - b1 * e0
+    db0, db1, db2 = e1 * a2 - e2 * a1, e2 * a0 - e0 * a2, e0 * a1 - e1 * a0
+    d = e0 * de0 + e1 * de1 + e2 * de2
+    r = math.sqrt(ee)
+    y = -r * d
+    theta = math.atan2(y, z)
+    rho = y * y + z * z
+    cz = -y / rho  # d theta = (z dy - y dz) / rho
+    cy = z / rho
+    dr = d / r
+    ge0 = cy * (-(dr * e0 + r * de0)) + cz * (a0 * eb + b0 * ea - 2.0 * e0 * ab)
+    ge1 = cy * (-(dr * e1 + r * de1)) + cz * (a1 * eb + b1 * ea - 2.0 * e1 * ab)
+    ge2 = cy * (-(dr * e2 + r * de2)) + cz * (a2 * eb + b2 * ea - 2.0 * e2 * ab)
+    ga0 = cy * (-r * da0) + cz * (e0 * eb - b0 * ee)
+    ga1 = cy * (-r * da1) + cz * (e1 * eb - b1 * ee)
+    ga2 = cy * (-r * da2) + cz * (e2 * eb - b2 * ee)
+    gb0 = cy * (-r * db0) + cz * (e0 * ea - a0 * ee)
+    gb1 = cy * (-r * db1) + cz * (e1 * ea - a1 * ee)
+    gb2 = cy * (-r * db2) + cz * (e2 * ea - a2 * ee)
+    grad[0] = -(ge0 + ga0 + gb0)
+    grad[1] = -(ge1 + ga1 + gb1)
+    grad[2] = -(ge2 + ga2 + gb2)
+    grad[3] = ge0
+    grad[4] = ge1
+    grad[5] = ge2
+    grad[6] = ga0
+    grad[7] = ga1
+    grad[8] = ga2
+    grad[9] = gb0
+    grad[10] = gb1
+    grad[11] = gb2
     return theta
 
 

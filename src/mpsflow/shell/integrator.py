@@ -26,6 +26,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit
 
+from .multigrid import block_row, bsr_matvec, vcycle
+
 FREE, FIXED, NORMAL = 0, 1, 2
 
 
@@ -89,41 +91,17 @@ def _filter(kind, normal, r):
 
 
 @njit(cache=True)
-def _matvec(indptr, indices, data, x, out):
-    for i in range(out.shape[0]):
-        s = 0.0
-        for p in range(indptr[i], indptr[i + 1]):
-            s += data[p] * x[indices[p]]
-        out[i] = s
+def _constraint_reaction(vptr, vcols, data, dv, b, rows, out):
+    """out_a = (A dv - b)_a for the constrained vertices a in ``rows`` (the constraint impulse)."""
+    for a in rows:
+        s0, s1, s2 = block_row(vptr, vcols, data, dv, a)
+        out[3 * a] = s0 - b[3 * a]
+        out[3 * a + 1] = s1 - b[3 * a + 1]
+        out[3 * a + 2] = s2 - b[3 * a + 2]
 
 
 @njit(cache=True)
-def _bmatvec(vptr, vcols, data, x, out):
-    """out = A x using the 3x3 vertex-block layout of the pattern (one index load per block)."""
-    for a in range(vptr.shape[0] - 1):
-        base = 9 * vptr[a]
-        rl = 3 * (vptr[a + 1] - vptr[a])
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        for k in range(vptr[a + 1] - vptr[a]):
-            b = vcols[vptr[a] + k]
-            x0 = x[3 * b]
-            x1 = x[3 * b + 1]
-            x2 = x[3 * b + 2]
-            p = base + 3 * k
-            s0 += data[p] * x0 + data[p + 1] * x1 + data[p + 2] * x2
-            p += rl
-            s1 += data[p] * x0 + data[p + 1] * x1 + data[p + 2] * x2
-            p += rl
-            s2 += data[p] * x0 + data[p + 1] * x1 + data[p + 2] * x2
-        out[3 * a] = s0
-        out[3 * a + 1] = s1
-        out[3 * a + 2] = s2
-
-
-@njit(cache=True)
-def _block_jacobi(data, diag_base, rowlen):
+def _block_jacobi(data, diag_base):
     """Inverses of the 3x3 diagonal blocks (block-Jacobi preconditioner)."""
     n = diag_base.shape[0]
     P = np.empty((n, 3, 3))
@@ -131,7 +109,7 @@ def _block_jacobi(data, diag_base, rowlen):
     for i in range(n):
         for r in range(3):
             for c in range(3):
-                B[r, c] = data[diag_base[i] + r * rowlen[i] + c]
+                B[r, c] = data[diag_base[i] + 3 * r + c]
         a, b, c_, d, e, f, g, h, k = B[0, 0], B[0, 1], B[0, 2], B[1, 0], B[1, 1], B[1, 2], B[2, 0], B[2, 1], B[2, 2]
         det = a * (e * k - f * h) - b * (d * k - f * g) + c_ * (d * h - e * g)
         if det <= 0.0 or not np.isfinite(det):
@@ -161,14 +139,14 @@ def _precond(P, r, out):
 
 
 @njit(cache=True)
-def pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, maxit, x0):
+def pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, tol, maxit, x0):
     """Modified PCG of Baraff & Witkin (1998, sec. 5.3): solves A x = b on the
     free subspace with x = z on the constrained one, block-Jacobi preconditioner,
     started from the filtered guess z + S x0 (warm start). Converged when the
     preconditioned residual norm is below tol times that of S b.
     Returns (x, iterations, relative residual)."""
     n = b.shape[0]
-    P = _block_jacobi(data, diag_base, rowlen)
+    P = _block_jacobi(data, diag_base)
     g = x0.copy()
     _filter(kind, normal, g)
     x = z + g
@@ -176,7 +154,7 @@ def pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, 
     s = np.empty(n)
     r = np.empty(n)
     c = np.empty(n)
-    _bmatvec(vptr, vcols, data, x, q)
+    bsr_matvec(vptr, vcols, data, x, q)
     for i in range(n):
         r[i] = b[i] - q[i]
     _filter(kind, normal, r)
@@ -196,7 +174,7 @@ def pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, 
         return x, 0, 0.0
     tol2 = tol * tol * delta0
     while delta > tol2 and it < maxit:
-        _bmatvec(vptr, vcols, data, c, q)
+        bsr_matvec(vptr, vcols, data, c, q)
         _filter(kind, normal, q)
         cq = 0.0
         for i in range(n):
@@ -239,7 +217,7 @@ def _mg_start(vptr, vcols, data, b, z, kind, normal, P, x0, x, r, fb):
     _filter(kind, normal, g)
     for i in range(x.shape[0]):
         x[i] = z[i] + g[i]
-    _bmatvec(vptr, vcols, data, x, r)
+    bsr_matvec(vptr, vcols, data, x, r)
     for i in range(x.shape[0]):
         r[i] = b[i] - r[i]
         fb[i] = b[i]
@@ -249,11 +227,10 @@ def _mg_start(vptr, vcols, data, b, z, kind, normal, P, x0, x, r, fb):
 
 
 @njit(cache=True)
-def _mg_cg_update(vptr, vcols, data, kind, normal, P, delta, c, q, x, r):
-    """q = S A c, x += alpha c, r -= alpha q with alpha = delta / c.q;
-    returns (c.q, r^T P r)."""
-    _bmatvec(vptr, vcols, data, c, q)
-    _filter(kind, normal, q)
+def _mg_cg_update(vptr, vcols, Af, P, delta, c, q, x, r):
+    """q = A_f c (= S A c for the filtered direction c), x += alpha c, r -= alpha q
+    with alpha = delta / c.q; returns (c.q, r^T P r)."""
+    bsr_matvec(vptr, vcols, Af, c, q)
     cq = 0.0
     for i in range(c.shape[0]):
         cq += c[i] * q[i]
@@ -279,16 +256,38 @@ def _mg_cg_direction(kind, normal, delta, s, r, c):
     return dnew
 
 
-def pcg_multigrid(mg, vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, maxit, x0):
+@njit(cache=True)
+def _mg_pcg_loop(vptr, vcols, Af, P, kind, normal, x, r, tol2, crit, maxit, h):
+    """The iterations of :func:`pcg_multigrid` (``h``: the V-cycle hierarchy,
+    :meth:`Multigrid.hierarchy`); returns (iterations, r^T P r)."""
+    n = x.shape[0]
+    s = np.empty(n)
+    q = np.empty(n)
+    c = np.zeros(n)
+    delta = 1.0
+    it = 0
+    while crit > tol2 and it < maxit:
+        vcycle(r, s, *h)
+        delta = _mg_cg_direction(kind, normal, delta, s, r, c)  # c = 0 at the start: beta irrelevant
+        if delta <= 0.0:
+            break
+        cq, crit = _mg_cg_update(vptr, vcols, Af, P, delta, c, q, x, r)
+        if cq <= 0.0:
+            break
+        it += 1
+    return it, crit
+
+
+def pcg_multigrid(mg, vptr, vcols, data, b, z, kind, normal, diag_base, tol, maxit, x0):
     """The modified PCG of :func:`pcg_filtered` with the aggregation multigrid
-    V-cycle of :mod:`mpsflow.shell.multigrid` (built on S A S + (I - S), exact
-    every step) as preconditioner. Stopping test unchanged: the block-Jacobi
-    norm of the filtered residual below tol times that of S b.
-    Returns (x, iterations, relative residual)."""
+    V-cycle of :mod:`mpsflow.shell.multigrid` (built on A_f = S A S + (I - S), exact
+    every step) as preconditioner; the CG products use A_f too (A_f c = S A c for
+    a filtered c). Stopping test unchanged: the block-Jacobi norm of the filtered
+    residual below tol times that of S b. Returns (x, iterations, relative residual)."""
     if not mg.levels:  # mesh too small for a coarse level: the multigrid is block Jacobi
-        return pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol, maxit, x0)
+        return pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, tol, maxit, x0)
     n = b.shape[0]
-    P = _block_jacobi(data, diag_base, rowlen)
+    P = _block_jacobi(data, diag_base)
     x = np.empty(n)
     r = np.empty(n)
     fb = np.empty(n)
@@ -299,25 +298,12 @@ def pcg_multigrid(mg, vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, 
     it = 0
     if crit > tol2:
         mg.update(data, kind, normal)
-        s = np.empty(n)
-        q = np.empty(n)
-        c = np.zeros(n)
-        delta = 1.0
-        while crit > tol2 and it < maxit:
-            mg.apply(r, s)
-            delta = _mg_cg_direction(kind, normal, delta, s, r, c)  # c = 0 at the start: beta irrelevant
-            if delta <= 0.0:
-                break
-            cq, crit = _mg_cg_update(vptr, vcols, data, kind, normal, P, delta, c, q, x, r)
-            if cq <= 0.0:
-                break
-            it += 1
+        it, crit = _mg_pcg_loop(vptr, vcols, mg.Af, P, kind, normal, x, r, tol2, crit, maxit, mg.hierarchy())
         if crit > tol2 and it < maxit:
             # breakdown (preconditioner not positive definite, e.g. rho underestimated):
             # sharpen rho for the next steps and finish with block-Jacobi PCG from x
             mg.estimate_rho(20)
-            x, it2, res = pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, rowlen, tol,
-                                       maxit - it, x)
+            x, it2, res = pcg_filtered(vptr, vcols, data, b, z, kind, normal, diag_base, tol, maxit - it, x)
             return x, it + it2, res
     return x, it, np.sqrt(max(crit, 0.0) / delta0)
 
@@ -339,6 +325,7 @@ def solve_direct(A: sp.csr_matrix, b: np.ndarray, cons: Constraints) -> np.ndarr
     (S A S + (I - S)) y = S (b - A z). Pure pin/prescribed constraints are
     eliminated by indexing instead (smaller system)."""
     z = cons.z.ravel()
+    A = A.tocsr()
     if not np.any(cons.kind == NORMAL):
         free = np.repeat(cons.kind == FREE, 3)
         x = z.copy()
@@ -386,9 +373,10 @@ def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: floa
     x = op.X + u
     ev = op.evaluate(x, v, c_mass=1.0, c_damp=tau, c_stiff=tau * tau, want_matrix=True, copy=False)
     A = ev.matrix
+    data = A.data.reshape(-1)  # the operator's BSR data (shared)
     if extra_damping is not None:
         p = op.pattern
-        _add_vertex_blocks(A.data, p.diag_base, p.rowlen, extra_damping, tau)
+        _add_vertex_blocks(data, p.diag_base, extra_damping, tau)
     b = resolvent_rhs(tau, f_ext, ev.K, ev.L, ev.Kv).ravel()
     t1 = time.perf_counter()
     z = np.ascontiguousarray(cons.z.ravel())
@@ -396,11 +384,11 @@ def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: floa
         p = op.pattern
         x0 = np.zeros_like(b) if guess is None else np.ascontiguousarray(guess, float).ravel()
         if preconditioner == "multigrid":
-            dv, it, res = pcg_multigrid(op.multigrid(), p.vptr, p.vcols, A.data, b, z, cons.kind, cons.normal,
-                                        p.diag_base, p.rowlen, tol, maxit, x0)
+            dv, it, res = pcg_multigrid(op.multigrid(), p.vptr, p.vcols, data, b, z, cons.kind, cons.normal,
+                                        p.diag_base, tol, maxit, x0)
         elif preconditioner == "jacobi":
-            dv, it, res = pcg_filtered(p.vptr, p.vcols, A.data, b, z, cons.kind, cons.normal,
-                                       p.diag_base, p.rowlen, tol, maxit, x0)
+            dv, it, res = pcg_filtered(p.vptr, p.vcols, data, b, z, cons.kind, cons.normal,
+                                       p.diag_base, tol, maxit, x0)
         else:
             raise ValueError(f"unknown preconditioner {preconditioner!r}")
     elif linear == "direct":
@@ -410,22 +398,21 @@ def implicit_step(op, u: np.ndarray, v: np.ndarray, f_ext: np.ndarray, tau: floa
         raise ValueError(f"unknown linear solver {linear!r}")
     t2 = time.perf_counter()
     reaction = np.zeros_like(b)
-    if np.any(cons.kind != FREE):
+    rows = np.flatnonzero(cons.kind != FREE)
+    if len(rows):
         p = op.pattern
-        _bmatvec(p.vptr, p.vcols, A.data, dv, reaction)
-        reaction -= b
-        reaction[np.repeat(cons.kind == FREE, 3)] = 0.0
+        _constraint_reaction(p.vptr, p.vcols, data, dv, b, rows, reaction)
     dv = dv.reshape(-1, 3)
     du = displacement_increment(tau, v, dv)
     return StepResult(du, dv, int(it), float(res), t1 - t0, t2 - t1, reaction.reshape(-1, 3))
 
 
 @njit(cache=True)
-def _add_vertex_blocks(data, diag_base, rowlen, blocks, scale):
+def _add_vertex_blocks(data, diag_base, blocks, scale):
     for i in range(blocks.shape[0]):
         for r in range(3):
             for c in range(3):
-                data[diag_base[i] + r * rowlen[i] + c] += scale * blocks[i, r, c]
+                data[diag_base[i] + 3 * r + c] += scale * blocks[i, r, c]
 
 
 def explicit_velocity(op, u, v, f_ext, tau, cons: Constraints) -> np.ndarray:

@@ -150,8 +150,7 @@ class ShellSimulation:
         self.stats = dict(cg_iterations=0, cg_max=0, t_assemble=0.0, t_solve=0.0, t_step=0.0, contacts=0,
                           projected=0)
         self._omega_max = None
-        self._dv_prev = None
-        self._dv_prev2 = None
+        self._dv_hist = []  # the last (up to three) dv, oldest first
         self._anchor = None
         self._released = np.zeros(n, bool)
 
@@ -252,14 +251,19 @@ class ShellSimulation:
         return float(min(caps))
 
     def cg_guess(self) -> np.ndarray | None:
-        """CG start: dv extrapolated linearly from the last two steps (2 dv[n-1] - dv[n-2]),
-        the last dv after one step, none at the first. Only the start changes: CG still
-        iterates to cg_tol."""
-        if self._dv_prev is None:
+        """CG start: dv extrapolated quadratically from the last three steps
+        (3 dv[n-1] - 3 dv[n-2] + dv[n-3]; linearly, 2 dv[n-1] - dv[n-2], after two
+        steps, the last dv after one, none at the first). Only the start changes: CG
+        still iterates to cg_tol (cloth_hanging: 11.4 -> 10.0 iterations against
+        the linear extrapolation)."""
+        h = self._dv_hist
+        if not h:
             return None
-        if self._dv_prev2 is None:
-            return self._dv_prev
-        return 2.0 * self._dv_prev - self._dv_prev2
+        if len(h) == 1:
+            return h[-1]
+        if len(h) == 2:
+            return 2.0 * h[-1] - h[-2]
+        return 3.0 * (h[-1] - h[-2]) + h[-3]
 
     def step(self, dt: float) -> dict:
         t0 = _time.perf_counter()
@@ -274,7 +278,7 @@ class ShellSimulation:
             res = implicit_step(self.op, self.u, v, f, tau, cons, self.linear, self.cfg.cg_tol,
                                 self.cfg.cg_max_iter, extra_damping=D, guess=self.cg_guess(),
                                 preconditioner=self.cfg.cg_preconditioner)
-            self._dv_prev2, self._dv_prev = self._dv_prev, res.dv
+            self._dv_hist = self._dv_hist[-2:] + [res.dv]
             u_new, v_new = advance(self.u, v, res.du, res.dv)
             impulse = res.reaction
             self.stats["cg_iterations"] += res.iterations
