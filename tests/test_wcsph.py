@@ -215,6 +215,46 @@ def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
     assert count == 0 and d2 == 0.0 and np.array_equal(x, pos) and np.array_equal(r, rho)
 
 
+def test_passes_do_not_depend_on_the_split_into_runs_nor_on_the_wall_row_shortcut():
+    """fluid_forces and start_step give the same bits whatever the rows' split into per-thread runs
+    (equations.balanced_chunks), and the wall pass over the rows that list fluid (the others keep
+    their constants) equals the pass over all solid rows."""
+    from mpsflow.runner import make_simulation
+
+    case = mpsflow.load_case("dam_break_2d", {**QUIET, "particles.spacing": 0.146 / 20, "time.end": 0.1})
+    sim = make_simulation(case)
+    for _ in range(40):
+        sim.step(sim.stable_dt())
+    S, p, rho, vw = sim.S.copy(), sim.pressure.copy(), sim.rho.copy(), sim.vwall.copy()
+    sim._wall_state(full=True)
+    for a, b in ((S, sim.S), (p, sim.pressure), (rho, sim.rho), (vw, sim.vwall)):
+        assert np.array_equal(a, b)
+    assert 0 < len(sim._work.wall_rows) < len(sim.sidx)
+    s, nl, w = sim.sph, sim.nlist, sim._work_arrays()
+    outs = []
+    for nchunk in (None, 1, 2, 3, 7):
+        bounds = None if nchunk is None else eq.balanced_chunks(sim.fidx, nl.cnt, nchunk)
+        if bounds is not None:
+            assert bounds[0] == 0 and bounds[-1] == len(sim.fidx) and np.all(np.diff(bounds) >= 0)
+        acc, vel = np.zeros_like(sim.acc), sim.vel.copy()
+        cj, cw, cc = np.zeros_like(w.cj), np.zeros_like(w.cw), np.zeros_like(w.cc)
+        gw, dd, a2, v2 = np.zeros_like(w.gw), np.zeros_like(w.dd), np.zeros_like(w.a2), np.zeros_like(w.v2)
+        eq.fluid_forces(sim.S, sim.fidx, nl.nbr, nl.cnt, sim.kernel, sim.h, sim.sig, sim.mass, sim.gravity, sim.rho0,
+                        sim.c0, sim.nu, s.artificial_viscosity, True, s.delta, True, sim.period, True, 1e-4, acc, vel,
+                        cj, cw, cc, gw, dd, a2, v2, bounds)
+        S2, pos, r, pp = sim.S.copy(), sim.pos.copy(), sim.rho.copy(), sim.pressure.copy()
+        drho, inv = np.zeros(sim.n), sim.inv_rho.copy()
+        g = sim.walls
+        count, d2 = eq.start_step(S2, sim.fidx, cj, cw, cc, gw, dd, pos, vel, acc, r, drho, inv, pp, 1e-4, 2e-4,
+                                  sim.rho0, sim.B, sim.gamma, sim.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
+                                  g.restitution, nl._ref, sim.period, np.zeros(len(sim.fidx)), bounds)
+        rows = [np.concatenate([cw[k, :cc[k]].ravel() for k in range(len(cc))])]
+        outs.append([acc, vel, cc, gw, dd, a2, v2, S2, pos, r, drho, pp, np.array([count, d2])] + rows)
+    for o in outs[1:]:
+        for a, b in zip(outs[0], o):
+            assert np.array_equal(a, b)
+
+
 def test_fixed_neighbor_rows_equal_the_shared_list():
     """FixedNeighborList finds the same neighbours as NeighborList (2D, 3D, periodic axes), with
     rows of the non-``full`` particles filtered to the ``full`` ones."""

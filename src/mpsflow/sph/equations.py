@@ -399,18 +399,39 @@ def separation_fast(S, i, j, period, dim3, anyper):
     return dx, dy, dz, dx * dx + dy * dy + dz * dz
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, inline="always")
+def guard_due(pos, i, lo, hi, closed_hi, obs_lo, obs_hi):
+    """True if walls.reflect_at_box_walls would correct particle i (its tests, in its order)."""
+    dim = pos.shape[1]
+    for a in range(dim):
+        x = pos[i, a]
+        if x < lo[a] or (closed_hi[a] and x > hi[a]):
+            return True
+    for o in range(obs_lo.shape[0]):
+        inside = True
+        for a in range(dim):
+            if not (obs_lo[o, a] < pos[i, a] < obs_hi[o, a]):
+                inside = False
+        if inside:
+            return True
+    return False
+
+
+@nb.njit(cache=True, parallel=True, error_model="numpy")
 def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p, half_dt, dt, rho0, b, gamma,
-               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, ref, period, disp2):
+               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, ref, period, disp2, bounds=None):
     """First half of a kick-drift-kick step on the fluid (see the notes above), one pass:
 
     v^{n+1/2} = v^n + dt/2 a^n; D rho_i/Dt = rho_i sum_j V_j F x_ij . v_ij + D_i (continuity, Monaghan
     1992, walls at rest; D_i the delta-SPH diffusion, stored by :func:`fluid_forces` at x^n, rho^n);
     rho^{n+1} = rho^n + dt D rho/Dt; x^{n+1} = x^n + dt v^{n+1/2}; p^{n+1} = F(rho^{n+1}) (Tait,
     seed eq 44) and the packed fluid rows of ``S``; then the shared wall guard
-    (walls.reflect_at_box_walls). A neighbour's v^{n+1/2} is formed on the fly from ``vel`` and
-    ``acc`` (the same operation as the kick), so that ``vel`` keeps v^n during the pass: v^{n+1/2}
-    goes to the velocity columns of ``S`` only, and :func:`fluid_forces` writes v^{n+1} into ``vel``.
+    (walls.reflect_at_box_walls), only if some particle needs it (:func:`guard_due`: its serial
+    pass over all particles is a tenth of this pass on one thread, more on two). A neighbour's
+    v^{n+1/2} is formed on the fly from ``vel`` and ``acc`` (the same operation as the kick), so
+    that ``vel`` keeps v^n during the pass: v^{n+1/2} goes to the velocity columns of ``S`` only,
+    and :func:`fluid_forces` writes v^{n+1} into ``vel``. ``bounds``: the fluid rows in runs, one
+    per thread (:func:`balanced_chunks`); None: numba's split.
     Returns (guard corrections, largest squared displacement from ``ref``, the last neighbour build).
     """
     nf = fidx.shape[0]
@@ -421,45 +442,54 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
     for a in range(dim):
         if period[a] > 0.0:
             anyper = True
-    for k in nb.prange(nf):
-        i = fidx[k]
-        ux = vel[i, 0] + half_dt * acc[i, 0]
-        uy = vel[i, 1] + half_dt * acc[i, 1]
-        uz = vel[i, 2] + half_dt * acc[i, 2] if dim3 else 0.0
-        s = gw[k, 0] * ux + gw[k, 1] * uy  # walls at rest: v_ij = v_i
-        if dim3:
-            s += gw[k, 2] * uz
-        for q in range(cc[k]):
-            j = cj[k, q]
-            s += cw[k, q, 0] * (ux - (vel[j, 0] + half_dt * acc[j, 0]))
-            s += cw[k, q, 1] * (uy - (vel[j, 1] + half_dt * acc[j, 1]))
+    if bounds is None:
+        bb = np.arange(nf + 1)
+    else:
+        bb = bounds
+    due = 0
+    for t in nb.prange(bb.shape[0] - 1):
+        for k in range(bb[t], bb[t + 1]):
+            i = fidx[k]
+            ux = vel[i, 0] + half_dt * acc[i, 0]
+            uy = vel[i, 1] + half_dt * acc[i, 1]
+            uz = vel[i, 2] + half_dt * acc[i, 2] if dim3 else 0.0
+            s = gw[k, 0] * ux + gw[k, 1] * uy  # walls at rest: v_ij = v_i
             if dim3:
-                s += cw[k, q, 2] * (uz - (vel[j, 2] + half_dt * acc[j, 2]))
-        r = rho[i] * s + dd[k]
-        drho[i] = r
-        rho_i = rho[i] + dt * r
-        rho[i] = rho_i
-        pi = tait_pressure(rho_i, rho0, b, gamma)
-        p[i] = pi
-        ir = 1.0 / rho_i
-        inv_rho[i] = ir
-        S[i, V] = ux
-        S[i, V + 1] = uy
-        if dim3:
-            S[i, V + 2] = uz
-        d2 = 0.0
-        for a in range(dim):
-            x = pos[i, a] + dt * S[i, V + a]
-            pos[i, a] = x
-            S[i, a] = x
-            d = min_image(x - ref[i, a], period[a]) if anyper else x - ref[i, a]
-            d2 += d * d
-        S[i, R] = rho_i
-        S[i, R + 1] = ir
-        S[i, R + 2] = pi
-        S[i, R + 3] = 1.0
-        disp2[k] = d2
-    count = reflect_at_box_walls(pos, S[:, V:V + dim], fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution)
+                s += gw[k, 2] * uz
+            for q in range(cc[k]):
+                j = cj[k, q]
+                s += cw[k, q, 0] * (ux - (vel[j, 0] + half_dt * acc[j, 0]))
+                s += cw[k, q, 1] * (uy - (vel[j, 1] + half_dt * acc[j, 1]))
+                if dim3:
+                    s += cw[k, q, 2] * (uz - (vel[j, 2] + half_dt * acc[j, 2]))
+            r = rho[i] * s + dd[k]
+            drho[i] = r
+            rho_i = rho[i] + dt * r
+            rho[i] = rho_i
+            pi = tait_pressure(rho_i, rho0, b, gamma)
+            p[i] = pi
+            ir = 1.0 / rho_i
+            inv_rho[i] = ir
+            S[i, V] = ux
+            S[i, V + 1] = uy
+            if dim3:
+                S[i, V + 2] = uz
+            d2 = 0.0
+            for a in range(dim):
+                x = pos[i, a] + dt * S[i, V + a]
+                pos[i, a] = x
+                S[i, a] = x
+                d = min_image(x - ref[i, a], period[a]) if anyper else x - ref[i, a]
+                d2 += d * d
+            S[i, R] = rho_i
+            S[i, R + 1] = ir
+            S[i, R + 2] = pi
+            S[i, R + 3] = 1.0
+            disp2[k] = d2
+            due += guard_due(pos, i, lo, hi, closed_hi, obs_lo, obs_hi)
+    count = 0
+    if due:
+        count = reflect_at_box_walls(pos, S[:, V:V + dim], fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution)
     if count:  # a particle was put back on a wall face: its packed position and displacement anew
         for k in range(nf):
             i = fidx[k]
@@ -537,9 +567,180 @@ def wall_state(S, sidx, kind, nbr, cnt, kernel, h, sig, gravity, rho0, b, gamma,
         S[w, R + 2] = pw
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True)
+def balanced_chunks(fidx, cnt, nchunk):
+    """Row bounds b[0] = 0 <= ... <= b[nchunk] = len(fidx) splitting the fluid rows into ``nchunk``
+    runs with about equal listed pairs (a pass's work), one run per thread."""
+    nf = fidx.shape[0]
+    b = np.empty(nchunk + 1, np.int64)
+    tot = 0
+    for k in range(nf):
+        tot += cnt[fidx[k]]
+    b[0] = 0
+    c = 1
+    run = 0
+    for k in range(nf):
+        while c < nchunk and run * nchunk >= c * tot:
+            b[c] = k
+            c += 1
+        run += cnt[fidx[k]]
+    while c <= nchunk:
+        b[c] = nf
+        c += 1
+    return b
+
+
+def _make_fluid_rows(dim3):
+    """:func:`fluid_forces`'s loop for one dimension, ``dim3`` a compile-time constant (with a
+    run-time test the 2D loops carry z code and run 1.4x slower)."""
+    dim = 3 if dim3 else 2
+    V, R = dim, 2 * dim
+
+    @nb.njit(cache=True, parallel=True, error_model="numpy")
+    def fluid_rows(S, fidx, nbr, cnt, kernel, inv_h, sig, m, gravity, r2cut, eta2, ach, nu, wall_nu,
+                   two_delta_hc0, hydro, period, anyper, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, b):
+        gx, gy = gravity[0], gravity[1]
+        gz = gravity[2] if dim3 else 0.0
+        cap = nbr.shape[1]
+        for t in nb.prange(b.shape[0] - 1):
+            T = np.empty((9, cap))  # per pair: x_ij (3), r2, fluid flag, V_j F x_ij (3), diffusion term
+            P = np.empty((6, cap))  # per pair: pressure + artificial viscosity, laminar viscosity (3 each)
+            for k in range(b[t], b[t + 1]):
+                i = fidx[k]
+                ux, uy = S[i, V], S[i, V + 1]
+                uz = S[i, V + 2] if dim3 else 0.0
+                rho_i = S[i, R]
+                ir_i = S[i, R + 1]
+                p_i = S[i, R + 2]
+                p_iw = p_i if p_i > 0.0 else 0.0
+                # (1) the listed neighbours within 2h (and r > 0), compacted without a branch
+                c = 0
+                if anyper:
+                    for q in range(cnt[i]):
+                        j = nbr[i, q]
+                        dx, dy, dz, r2 = separation_fast(S, i, j, period, dim3, True)
+                        cj[k, c] = j
+                        T[0, c] = dx
+                        T[1, c] = dy
+                        if dim3:
+                            T[2, c] = dz
+                        T[3, c] = r2
+                        c += (r2 < r2cut) & (r2 != 0.0)
+                else:
+                    for q in range(cnt[i]):
+                        j = nbr[i, q]
+                        dx, dy, dz, r2 = separation_fast(S, i, j, period, dim3, False)
+                        cj[k, c] = j
+                        T[0, c] = dx
+                        T[1, c] = dy
+                        if dim3:
+                            T[2, c] = dz
+                        T[3, c] = r2
+                        c += (r2 < r2cut) & (r2 != 0.0)
+                # (2) the pair terms, operation for operation those of momentum_rate and continuity_rate
+                for e in range(c):
+                    j = cj[k, e]
+                    dx = T[0, e]
+                    dy = T[1, e]
+                    dz = T[2, e] if dim3 else 0.0
+                    r2 = T[3, e]
+                    f = kernel_f(kernel, np.sqrt(r2), inv_h, sig)
+                    isf = S[j, R + 3]
+                    ir_j = S[j, R + 1]
+                    rho_j = S[j, R]
+                    vol_j = m * ir_j
+                    vf = vol_j * f
+                    T[4, e] = isf
+                    T[5, e] = vf * dx
+                    T[6, e] = vf * dy
+                    if dim3:
+                        T[7, e] = vf * dz
+                    # rho^H_j - rho^H_i with g . (x_j - x_i) = -g . x_ij (diffusion: fluid pairs only)
+                    g_x = gx * dx + gy * dy
+                    if dim3:
+                        g_x += gz * dz
+                    T[8, e] = isf * density_diffusion_pair(rho_j - rho_i + hydro * g_x, vol_j, f)
+                    vjx, vjy = S[j, V], S[j, V + 1]  # fluid: v_j; wall: the no-slip ghost velocity
+                    vjz = S[j, V + 2] if dim3 else 0.0
+                    cg = pressure_pair(p_i if isf > 0.0 else p_iw, S[j, R + 2], ir_i, ir_j, m)
+                    vx = (ux - isf * vjx) * dx + (uy - isf * vjy) * dy  # walls at rest
+                    if dim3:
+                        vx += (uz - isf * vjz) * dz
+                    cg += artificial_viscosity_pair(ach, vx, rho_i, rho_j, m, r2, eta2)  # +-0 if alpha = 0
+                    cg *= f
+                    P[0, e] = cg * dx
+                    P[1, e] = cg * dy
+                    if dim3:
+                        P[2, e] = cg * dz
+                    cv = morris_viscosity_pair(nu, ir_i, ir_j, m, f) * (1.0 if isf > 0.0 else wall_nu)  # 0 if nu = 0
+                    P[3, e] = cv * (ux - vjx)
+                    P[4, e] = cv * (uy - vjy)
+                    if dim3:
+                        P[5, e] = cv * (uz - vjz)
+                # (3) the sums, in list order
+                ax = 0.0
+                ay = 0.0
+                az = 0.0
+                wx = 0.0
+                wy = 0.0
+                wz = 0.0
+                ddi = 0.0
+                for e in range(c):
+                    isf = T[4, e]
+                    isw = 1.0 - isf
+                    ex = T[5, e]
+                    ey = T[6, e]
+                    cw[k, e, 0] = isf * ex
+                    cw[k, e, 1] = isf * ey
+                    ddi += T[8, e]
+                    wx += isw * ex
+                    wy += isw * ey
+                    if dim3:
+                        ez = T[7, e]
+                        cw[k, e, 2] = isf * ez
+                        wz += isw * ez
+                    ax += P[0, e]
+                    ay += P[1, e]
+                    if dim3:
+                        az += P[2, e]
+                    ax += P[3, e]
+                    ay += P[4, e]
+                    if dim3:
+                        az += P[5, e]
+                cc[k] = c
+                gw[k, 0] = wx
+                gw[k, 1] = wy
+                if dim3:
+                    gw[k, 2] = wz
+                dd[k] = two_delta_hc0 * ddi
+                if momentum:
+                    ax += gravity[0]
+                    ay += gravity[1]
+                    acc[i, 0] = ax
+                    acc[i, 1] = ay
+                    s2 = ax * ax + ay * ay
+                    if dim3:
+                        az += gravity[2]
+                        acc[i, 2] = az
+                        s2 += az * az
+                    a2[k] = s2
+                    v2s = 0.0
+                    for a in range(dim):
+                        if half_dt != 0.0:  # v^{n+1} = v^{n+1/2} + dt/2 a^{n+1}, v^{n+1/2} from the packed row
+                            vel[i, a] = S[i, V + a] + half_dt * acc[i, a]
+                        v2s += vel[i, a] * vel[i, a]
+                    v2[k] = v2s
+
+    return fluid_rows
+
+
+_fluid_rows_2d = _make_fluid_rows(False)
+_fluid_rows_3d = _make_fluid_rows(True)
+
+
+@nb.njit(cache=True)
 def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, alpha, wall_viscous, delta,
-                 fourtakas, period, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2):
+                 fourtakas, period, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, bounds=None):
     """The fluid rows' pass at (x^{n+1}, rho^{n+1}), one kernel evaluation per pair:
 
     * with ``momentum``: the acceleration (:func:`momentum_rate`: pressure gradient, Monaghan 1992;
@@ -547,17 +748,25 @@ def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, al
       then the closing kick v += dt/2 a (``half_dt``; 0 at the start), a2[k] = |a_i|^2 and
       v2[k] = |v_i|^2 after the kick;
     * always: the factors of the continuity equation (Monaghan 1992) at this x and rho, for
-      :func:`start_step`: cw[k, c] = V_j F x_ij for the fluid neighbours cj[k, c] (cc[k] of
-      them), gw[k] = sum over wall neighbours of V_j F x_ij, and dd[k] = the density diffusion
-      2 delta h c0 sum_j V_j (rho_j - rho_i - rho^H_ji) F (Molteni & Colagrossi 2009; Fourtakas
-      et al. 2019 with ``fourtakas``; ``delta`` = 0: off).
+      :func:`start_step`: for the neighbours within 2h, cj[k, :cc[k]] (fluid and walls, in list
+      order), cw[k, c] = V_j F x_ij of a fluid neighbour and 0 of a wall (exact zeros, which add
+      nothing to the continuity sum), gw[k] = sum over wall neighbours of V_j F x_ij, and dd[k] =
+      the density diffusion 2 delta h c0 sum_j V_j (rho_j - rho_i - rho^H_ji) F (Molteni &
+      Colagrossi 2009; Fourtakas et al. 2019 with ``fourtakas``; ``delta`` = 0: off).
 
-    Row k of the outputs belongs to fluid particle i = fidx[k].
+    Row k of the outputs belongs to fluid particle i = fidx[k]. ``bounds``: the rows in runs, one
+    per thread (:func:`balanced_chunks`); None: one run.
+
+    Each row is three loops over per-run scratch (:func:`_make_fluid_rows`), with the floating-point
+    operations of :func:`momentum_rate` and :func:`continuity_rate` and their sums in the same
+    order, so the same answers to the last bit: (1) the listed neighbours within 2h, compacted
+    without a branch (about a quarter of a skin list lies beyond 2h, a branch the processor
+    mispredicts); (2) the pair terms, a loop without branches or sums, which the compiler
+    vectorises (gathering the neighbours' packed rows); (3) the sums in list order.
     """
     n, width = S.shape
     dim = (width - 4) // 2
     dim3 = dim == 3
-    V, R = dim, 2 * dim
     inv_h = 1.0 / h
     r2cut = 4.0 * h * h
     eta2 = 0.01 * h * h
@@ -565,88 +774,17 @@ def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, al
     wall_nu = 1.0 if wall_viscous else 0.0
     two_delta_hc0 = 2.0 * delta * h * c0
     hydro = rho0 / (c0 * c0) if fourtakas else 0.0
-    gx, gy = gravity[0], gravity[1]
-    gz = gravity[2] if dim3 else 0.0
     anyper = False
     for a in range(dim):
         if period[a] > 0.0:
             anyper = True
-    for k in nb.prange(fidx.shape[0]):
-        i = fidx[k]
-        ux, uy = S[i, V], S[i, V + 1]
-        uz = S[i, V + 2] if dim3 else 0.0
-        rho_i = S[i, R]
-        ir_i = S[i, R + 1]
-        p_i = S[i, R + 2]
-        p_iw = p_i if p_i > 0.0 else 0.0
-        ax = 0.0
-        ay = 0.0
-        az = 0.0
-        wx = 0.0
-        wy = 0.0
-        wz = 0.0
-        ddi = 0.0
-        c = 0
-        for q in range(cnt[i]):
-            j = nbr[i, q]
-            dx, dy, dz, r2 = separation_fast(S, i, j, period, dim3, anyper)
-            if r2 >= r2cut or r2 == 0.0:
-                continue
-            f = kernel_f(kernel, np.sqrt(r2), inv_h, sig)
-            isf = S[j, R + 3]
-            ir_j = S[j, R + 1]
-            vol_j = m * ir_j
-            vf = vol_j * f
-            if isf > 0.0:
-                cj[k, c] = j
-                cw[k, c, 0] = vf * dx
-                cw[k, c, 1] = vf * dy
-                if dim3:
-                    cw[k, c, 2] = vf * dz
-                c += 1
-                # rho^H_j - rho^H_i with g . (x_j - x_i) = -g . x_ij
-                dji = S[j, R] - rho_i + hydro * (gx * dx + gy * dy + gz * dz)
-                ddi += density_diffusion_pair(dji, vol_j, f)
-            else:
-                wx += vf * dx
-                wy += vf * dy
-                wz += vf * dz
-            if momentum:
-                vjx, vjy = S[j, V], S[j, V + 1]  # fluid: v_j; wall: the no-slip ghost velocity
-                vjz = S[j, V + 2] if dim3 else 0.0
-                cg = pressure_pair(p_i if isf > 0.0 else p_iw, S[j, R + 2], ir_i, ir_j, m)
-                if alpha > 0.0:
-                    vx = (ux - isf * vjx) * dx + (uy - isf * vjy) * dy + (uz - isf * vjz) * dz  # walls at rest
-                    cg += artificial_viscosity_pair(ach, vx, rho_i, S[j, R], m, r2, eta2)
-                cg *= f
-                ax += cg * dx
-                ay += cg * dy
-                az += cg * dz
-                if nu > 0.0:
-                    cv = morris_viscosity_pair(nu, ir_i, ir_j, m, f) * (1.0 if isf > 0.0 else wall_nu)
-                    ax += cv * (ux - vjx)
-                    ay += cv * (uy - vjy)
-                    az += cv * (uz - vjz)
-        cc[k] = c
-        gw[k, 0] = wx
-        gw[k, 1] = wy
-        if dim3:
-            gw[k, 2] = wz
-        dd[k] = two_delta_hc0 * ddi
-        if momentum:
-            ax += gravity[0]
-            ay += gravity[1]
-            acc[i, 0] = ax
-            acc[i, 1] = ay
-            s2 = ax * ax + ay * ay
-            if dim3:
-                az += gravity[2]
-                acc[i, 2] = az
-                s2 += az * az
-            a2[k] = s2
-            v2s = 0.0
-            for a in range(dim):
-                if half_dt != 0.0:  # v^{n+1} = v^{n+1/2} + dt/2 a^{n+1}, v^{n+1/2} from the packed row
-                    vel[i, a] = S[i, V + a] + half_dt * acc[i, a]
-                v2s += vel[i, a] * vel[i, a]
-            v2[k] = v2s
+    if bounds is None:
+        b = np.array([0, fidx.shape[0]], np.int64)
+    else:
+        b = bounds
+    if dim3:
+        _fluid_rows_3d(S, fidx, nbr, cnt, kernel, inv_h, sig, m, gravity, r2cut, eta2, ach, nu, wall_nu,
+                       two_delta_hc0, hydro, period, anyper, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, b)
+    else:
+        _fluid_rows_2d(S, fidx, nbr, cnt, kernel, inv_h, sig, m, gravity, r2cut, eta2, ach, nu, wall_nu,
+                       two_delta_hc0, hydro, period, anyper, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, b)

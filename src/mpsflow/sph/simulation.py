@@ -42,42 +42,47 @@ def _row_capacity(dim: int, reach: float) -> int:
     return int(1.25 * vol) + 8
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, error_model="numpy")
 def _state_ok(pos, vel, p, rho, fluid, lo, hi, period, tank_lo, tank_hi, tank_hi_closed, obs_lo, obs_hi, tol, rho0,
               n_fluid0):
     """True when none of the conditions of ParticleSimulation.check() and WCSPHSimulation.check()
     holds: a non-finite position, velocity or pressure, a particle outside the domain, a changed
     fluid count, a fluid particle beyond a wall face or inside an obstacle (leaked()), a fluid
-    density outside 0.7-1.3 rho0. One pass instead of some twenty numpy passes."""
+    density outside 0.7-1.3 rho0. One pass instead of some twenty numpy passes; serial (a few
+    microseconds, and no thread barrier per step), each test a loop of its own without branches
+    or an early exit (a count of failures), which the compiler vectorises."""
     n, dim = pos.shape
+    bad = 0
     nfl = 0
-    for i in range(n):  # serial: a few microseconds, and no thread barrier per step
-        b = not math.isfinite(p[i])
-        for a in range(dim):
-            x = pos[i, a]
-            if not (math.isfinite(x) and math.isfinite(vel[i, a])):
-                b = True
-            elif period[a] == 0.0 and (x < lo[a] or x > hi[a]):
-                b = True
-        if fluid[i]:
-            nfl += 1
+    good = 0  # finite values (|x| < inf: false for NaN and +-inf)
+    inf = np.inf
+    for i in range(n):
+        nfl += fluid[i]
+        good += abs(p[i]) < inf
+    x = pos.reshape(n * dim)
+    v = vel.reshape(n * dim)
+    for q in range(n * dim):
+        good += (abs(x[q]) < inf) & (abs(v[q]) < inf)
+    for a in range(dim):
+        if period[a] == 0.0:
+            l, u = lo[a], hi[a]
+            tl, tu = tank_lo[a] - tol, tank_hi[a] + tol
+            closed = tank_hi_closed[a]
+            for i in range(n):
+                y = pos[i, a]
+                bad += (y < l) | (y > u)
+                bad += fluid[i] & ((y < tl) | (closed & (y > tu)))
+    for k in range(obs_lo.shape[0]):
+        for i in range(n):
+            inside = fluid[i]
             for a in range(dim):
-                if period[a] == 0.0:
-                    if pos[i, a] < tank_lo[a] - tol or (tank_hi_closed[a] and pos[i, a] > tank_hi[a] + tol):
-                        b = True
-            for k in range(obs_lo.shape[0]):
-                inside = True
-                for a in range(dim):
-                    if not (pos[i, a] > obs_lo[k, a] + tol and pos[i, a] < obs_hi[k, a] - tol):
-                        inside = False
-                if inside:
-                    b = True
-            r = rho[i] / rho0
-            if not (math.isfinite(r) and r >= 0.7 and r <= 1.3):
-                b = True
-        if b:
-            return False
-    return nfl == n_fluid0
+                inside &= (pos[i, a] > obs_lo[k, a] + tol) & (pos[i, a] < obs_hi[k, a] - tol)
+            bad += inside
+    dense = 0  # fluid densities within 0.7-1.3 rho0 (NaN is not)
+    for i in range(n):
+        r = rho[i] / rho0
+        dense += fluid[i] & (r >= 0.7) & (r <= 1.3)
+    return bad == 0 and good == n * (dim + 1) and dense == nfl and nfl == n_fluid0
 
 
 class WCSPHSimulation(ParticleSimulation):
@@ -204,6 +209,15 @@ class WCSPHSimulation(ParticleSimulation):
             w.at = None
         return w
 
+    def _bounds(self, w):
+        """The fluid rows in one run per numba thread with about equal listed pairs (equations.balanced_chunks),
+        for the current neighbour list and thread count."""
+        key = (self.nlist.builds, nb.get_num_threads())
+        if getattr(w, "bounds_key", None) != key:
+            w.bounds = eq.balanced_chunks(self.fidx, self.nlist.cnt, key[1])
+            w.bounds_key = key
+        return w.bounds
+
     def _fluid_forces(self, momentum: bool, half_dt: float) -> None:
         s = self.sph
         w = self._work_arrays()
@@ -213,7 +227,8 @@ class WCSPHSimulation(ParticleSimulation):
         eq.fluid_forces(self.S, self.fidx, nl.nbr, nl.cnt, self.kernel, self.h, self.sig, self.mass, self.gravity,
                         self.rho0, self.c0, self.nu, s.artificial_viscosity, s.wall == "no_slip",
                         s.delta if s.density_diffusion != "none" else 0.0, s.density_diffusion == "fourtakas",
-                        self.period, momentum, half_dt, self.acc, self.vel, w.cj, w.cw, w.cc, w.gw, w.dd, w.a2, w.v2)
+                        self.period, momentum, half_dt, self.acc, self.vel, w.cj, w.cw, w.cc, w.gw, w.dd, w.a2, w.v2,
+                        self._bounds(w))
         w.at = (self.step_count, self.time)
         if momentum:
             nf = self.fidx.shape[0]
@@ -221,9 +236,20 @@ class WCSPHSimulation(ParticleSimulation):
             w.vmax = math.sqrt(w.v2.max()) if nf else 0.0
             w.vmax_at = w.at
 
-    def _wall_state(self) -> None:
-        nl = self.nlist
-        eq.wall_state(self.S, self.sidx, self.kind_i8, nl.nbr, nl.cnt, self.kernel, self.h, self.sig, self.gravity,
+    def _wall_state(self, full: bool = False) -> None:
+        """Adami's wall state (equations.wall_state). A solid row that lists no fluid gets the same
+        constants (p = 0, rho = rho0, no ghost velocity) every step, so after a pass over all solid
+        rows for the current neighbour list (``full``, or a new list) only the rows that list fluid
+        are evaluated (a fifth of them in the dam break: 2.5x less work)."""
+        nl, w = self.nlist, self._work
+        key = (nl.builds, id(nl.cnt))
+        if full or getattr(w, "walls_key", None) != key:
+            rows = self.sidx
+            w.wall_rows = self.sidx[nl.cnt[self.sidx] > 0]
+            w.walls_key = key
+        else:
+            rows = w.wall_rows
+        eq.wall_state(self.S, rows, self.kind_i8, nl.nbr, nl.cnt, self.kernel, self.h, self.sig, self.gravity,
                       self.rho0, self.B, self.gamma, self.period, self.pressure, self.rho, self.vwall)
 
     def acceleration(self) -> None:
@@ -234,7 +260,7 @@ class WCSPHSimulation(ParticleSimulation):
         t1 = _time.perf_counter()
         eq.equation_of_state(self.rho, self.pressure, self.inv_rho, self.kind_i8, self.rho0, self.B, self.gamma)
         eq.pack_state(self.S, self.pos, self.vel, self.rho, self.inv_rho, self.pressure, self.kind_i8)
-        self._wall_state()
+        self._wall_state(full=True)
         t2 = _time.perf_counter()
         self._fluid_forces(True, 0.0)
         t3 = _time.perf_counter()
@@ -286,7 +312,7 @@ class WCSPHSimulation(ParticleSimulation):
         count, disp2 = eq.start_step(self.S, self.fidx, w.cj, w.cw, w.cc, w.gw, w.dd, self.pos, self.vel, self.acc,
                                      self.rho, self.drho, self.inv_rho, self.pressure, 0.5 * dt, dt, self.rho0, self.B,
                                      self.gamma, self.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
-                                     g.restitution, nl._ref, self.period, w.disp2)
+                                     g.restitution, nl._ref, self.period, w.disp2, self._bounds(w))
         g.count += int(count)  # a guard only: Adami walls should never need it
         t1 = _time.perf_counter()
         if nl.due(disp2):
