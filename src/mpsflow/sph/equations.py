@@ -103,6 +103,37 @@ def equation_of_state(rho, p, inv_rho, kind, rho0, b, gamma):
 
 
 # ----------------------------------------------------------------------------- walls
+@nb.njit(cache=True, inline="always")
+def adami_wall_finish(S, w, sw, sp, svx, svy, svz, dim, dim3, rho0, b, gamma, p, rho, vwall):
+    """Adami, Hu & Adams (2012) wall state from the kernel-weighted sums over a wall particle's
+    fluid neighbours: p_w = sum (p_f + rho_f g . r_wf) W / sum W (never below 0), rho_w by the
+    inverted Tait equation (eq 44), and the no-slip wall velocity -sum v_f W / sum W; written
+    into p, rho, vwall and the packed state S."""
+    V, R = dim, 2 * dim
+    if sw > 0.0:
+        pw = sp / sw
+        if pw < 0.0:
+            pw = 0.0  # walls push, never pull: a free surface may leave a wall
+        rw = tait_density(pw, rho0, b, gamma)
+        inv = 1.0 / sw
+        vwall[w, 0] = -svx * inv
+        vwall[w, 1] = -svy * inv
+        if dim3:
+            vwall[w, 2] = -svz * inv
+    else:
+        pw = 0.0
+        rw = rho0
+        for a in range(dim):
+            vwall[w, a] = 0.0
+    p[w] = pw
+    rho[w] = rw
+    for a in range(dim):
+        S[w, V + a] = vwall[w, a]
+    S[w, R] = rw
+    S[w, R + 1] = 1.0 / rho0  # volume m / rho0 = l0^dim: the wall lattice does not compress
+    S[w, R + 2] = pw
+
+
 @nb.njit(cache=True, parallel=True)
 def adami_wall_state(S, kind, ptr, idx, kernel, h, sig, gravity, rho0, b, gamma, period, p, rho, vwall):
     """Wall and dummy particles' pressure, density and ghost velocity (Adami, Hu & Adams 2012).
@@ -148,28 +179,7 @@ def adami_wall_state(S, kind, ptr, idx, kernel, h, sig, gravity, rho0, b, gamma,
             svy += S[f, V + 1] * wk
             if dim3:
                 svz += S[f, V + 2] * wk
-        if sw > 0.0:
-            pw = sp / sw
-            if pw < 0.0:
-                pw = 0.0  # walls push, never pull: a free surface may leave a wall
-            rw = tait_density(pw, rho0, b, gamma)
-            inv = 1.0 / sw
-            vwall[w, 0] = -svx * inv
-            vwall[w, 1] = -svy * inv
-            if dim3:
-                vwall[w, 2] = -svz * inv
-        else:
-            pw = 0.0
-            rw = rho0
-            for a in range(dim):
-                vwall[w, a] = 0.0
-        p[w] = pw
-        rho[w] = rw
-        for a in range(dim):
-            S[w, V + a] = vwall[w, a]
-        S[w, R] = rw
-        S[w, R + 1] = 1.0 / rho0  # volume m / rho0 = l0^dim: the wall lattice does not compress
-        S[w, R + 2] = pw
+        adami_wall_finish(S, w, sw, sp, svx, svy, svz, dim, dim3, rho0, b, gamma, p, rho, vwall)
 
 
 # ----------------------------------------------------------------------------- pair terms
@@ -543,28 +553,7 @@ def wall_state(S, sidx, kind, nbr, cnt, kernel, h, sig, gravity, rho0, b, gamma,
             svy += S[f, V + 1] * wk
             if dim3:
                 svz += S[f, V + 2] * wk
-        if sw > 0.0:
-            pw = sp / sw
-            if pw < 0.0:
-                pw = 0.0  # walls push, never pull: a free surface may leave a wall
-            rw = tait_density(pw, rho0, b, gamma)
-            inv = 1.0 / sw
-            vwall[w, 0] = -svx * inv
-            vwall[w, 1] = -svy * inv
-            if dim3:
-                vwall[w, 2] = -svz * inv
-        else:
-            pw = 0.0
-            rw = rho0
-            for a in range(dim):
-                vwall[w, a] = 0.0
-        p[w] = pw
-        rho[w] = rw
-        for a in range(dim):
-            S[w, V + a] = vwall[w, a]
-        S[w, R] = rw
-        S[w, R + 1] = 1.0 / rho0  # volume m / rho0 = l0^dim: the wall lattice does not compress
-        S[w, R + 2] = pw
+        adami_wall_finish(S, w, sw, sp, svx, svy, svz, dim, dim3, rho0, b, gamma, p, rho, vwall)
 
 
 @nb.njit(cache=True)
