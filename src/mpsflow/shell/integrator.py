@@ -26,7 +26,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numba import njit
 
-from .multigrid import block_row, bsr_matvec, vcycle
+from .multigrid import _inv3_spd, block_row, bsr_matvec, vcycle
 
 FREE, FIXED, NORMAL = 0, 1, 2
 
@@ -105,29 +105,8 @@ def _block_jacobi(data, diag_base):
     """Inverses of the 3x3 diagonal blocks (block-Jacobi preconditioner)."""
     n = diag_base.shape[0]
     P = np.empty((n, 3, 3))
-    B = np.empty((3, 3))
     for i in range(n):
-        for r in range(3):
-            for c in range(3):
-                B[r, c] = data[diag_base[i] + 3 * r + c]
-        a, b, c_, d, e, f, g, h, k = B[0, 0], B[0, 1], B[0, 2], B[1, 0], B[1, 1], B[1, 2], B[2, 0], B[2, 1], B[2, 2]
-        det = a * (e * k - f * h) - b * (d * k - f * g) + c_ * (d * h - e * g)
-        if det <= 0.0 or not np.isfinite(det):
-            for r in range(3):
-                for c in range(3):
-                    P[i, r, c] = 0.0
-                P[i, r, r] = 1.0 / B[r, r] if B[r, r] > 0 else 1.0
-            continue
-        inv = 1.0 / det
-        P[i, 0, 0] = (e * k - f * h) * inv
-        P[i, 0, 1] = (c_ * h - b * k) * inv
-        P[i, 0, 2] = (b * f - c_ * e) * inv
-        P[i, 1, 0] = (f * g - d * k) * inv
-        P[i, 1, 1] = (a * k - c_ * g) * inv
-        P[i, 1, 2] = (c_ * d - a * f) * inv
-        P[i, 2, 0] = (d * h - e * g) * inv
-        P[i, 2, 1] = (b * g - a * h) * inv
-        P[i, 2, 2] = (a * e - b * d) * inv
+        _inv3_spd(data, diag_base[i], P, i)
     return P
 
 

@@ -83,16 +83,17 @@ def _project_block(kind, normal, a, b, data, k, out):
 
 
 @njit(cache=True, inline="always")
-def _inv3_spd(B, k, Dinv, i):
-    """Dinv[i] = B[9k:9k+9]^-1 (3x3, by cofactors); a diagonal fallback if det <= 0."""
-    a, b, c_, d, e, f, g, h, kk = B[9 * k], B[9 * k + 1], B[9 * k + 2], B[9 * k + 3], B[9 * k + 4], \
-        B[9 * k + 5], B[9 * k + 6], B[9 * k + 7], B[9 * k + 8]
+def _inv3_spd(B, o, Dinv, i):
+    """Dinv[i] = the inverse of the 3x3 block stored row-major at B[o:o+9] (by cofactors); a
+    diagonal fallback if det <= 0 (the block-Jacobi inverse of the smoother and of the PCG)."""
+    a, b, c_, d, e, f, g, h, kk = B[o], B[o + 1], B[o + 2], B[o + 3], B[o + 4], B[o + 5], B[o + 6], B[o + 7], \
+        B[o + 8]
     det = a * (e * kk - f * h) - b * (d * kk - f * g) + c_ * (d * h - e * g)
     if det <= 0.0 or not np.isfinite(det):
         for r in range(3):
             for c in range(3):
                 Dinv[i, r, c] = 0.0
-            br = B[9 * k + 4 * r]
+            br = B[o + 4 * r]
             Dinv[i, r, r] = 1.0 / br if br > 0 else 1.0
         return
     inv = 1.0 / det
@@ -145,7 +146,7 @@ def filtered_operator(vptr, vcols, data, kind, normal, filtered, diag, Af, Dinv,
             ap_data[b + 6] = s6
             ap_data[b + 7] = s7
             ap_data[b + 8] = s8
-        _inv3_spd(Af, diag[a], Dinv, a)
+        _inv3_spd(Af, 9 * diag[a], Dinv, a)
 
 
 @njit(cache=True, parallel=True)
