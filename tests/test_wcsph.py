@@ -126,10 +126,9 @@ def _dense_rates(pos, vel, rho, p, kind, vghost, h, m, g, rho0, c0, nu, alpha, d
     return drho[fl], acc[fl]
 
 
-def test_rates_match_a_dense_evaluation_of_the_same_equations():
-    """The neighbour-list passes equal an all-pairs sum of the same formulas."""
-    from mpsflow.neighbors import NeighborList
-
+def _random_wall_and_fluid_state():
+    """A jittered 12 x 12 lattice (bottom three rows wall), random velocities, densities within
+    1% of rho0, Tait pressures and random wall ghost velocities: the state both rate tests use."""
     rng = np.random.default_rng(3)
     l0 = 0.01
     h = 1.5 * l0
@@ -146,6 +145,15 @@ def test_rates_match_a_dense_evaluation_of_the_same_equations():
     vghost = np.where(fl[:, None], 0.0, rng.normal(0, 0.2, (n, 2)))
     g = np.array([0.0, -9.81])
     m, nu, alpha, delta = rho0 * l0 ** 2, 1e-3, 0.1, 0.1
+    return l0, h, pos, kind, n, fl, rho0, c0, b, vel, rho, p, vghost, g, m, nu, alpha, delta
+
+
+def test_rates_match_a_dense_evaluation_of_the_same_equations():
+    """The neighbour-list passes equal an all-pairs sum of the same formulas."""
+    from mpsflow.neighbors import NeighborList
+
+    (l0, h, pos, kind, n, fl, rho0, c0, b, vel, rho, p, vghost, g, m, nu, alpha,
+     delta) = _random_wall_and_fluid_state()
     nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, 2 * h, 0.3 * l0)
     nl.build(pos, active=np.ones(n, np.bool_))
     S = np.zeros((n, eq.state_width(2)))
@@ -168,22 +176,8 @@ def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
     (neighbors.FixedNeighborList, walls listing fluid only) equal the all-pairs sums."""
     from mpsflow.neighbors import FixedNeighborList
 
-    rng = np.random.default_rng(3)
-    l0 = 0.01
-    h = 1.5 * l0
-    grid = np.array([(i, j) for i in range(12) for j in range(12)], float) * l0
-    pos = grid + rng.uniform(-0.2, 0.2, grid.shape) * l0
-    kind = np.where(grid[:, 1] < 3 * l0, 1, 0).astype(np.int8)
-    n = len(pos)
-    fl = kind == 0
-    rho0, c0 = 1000.0, 20.0
-    b = c0 * c0 * rho0 / 7
-    vel = np.where(fl[:, None], rng.normal(0, 0.3, (n, 2)), 0.0)
-    rho = rho0 * (1 + rng.uniform(-0.01, 0.01, n))
-    p = b * ((rho / rho0) ** 7 - 1)
-    vghost = np.where(fl[:, None], 0.0, rng.normal(0, 0.2, (n, 2)))
-    g = np.array([0.0, -9.81])
-    m, nu, alpha, delta = rho0 * l0 ** 2, 1e-3, 0.1, 0.1
+    (l0, h, pos, kind, n, fl, rho0, c0, b, vel, rho, p, vghost, g, m, nu, alpha,
+     delta) = _random_wall_and_fluid_state()
     nl = FixedNeighborList(pos.min(0) - l0, pos.max(0) + l0, 2 * h, 0.3 * l0, capacity=4)  # grows
     nl.build(pos, full=fl)
     assert nl.nbr.shape[1] >= nl.cnt.max() and all(fl[nl.nbr[i, :nl.cnt[i]]].all() for i in np.flatnonzero(~fl))
