@@ -76,7 +76,8 @@ def main(argv=None):
     steps = 10 if a.quick else a.steps
     rows = []
     print(f"cores visible: {os.cpu_count()}, NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS', 'default')}, "
-          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset (mpsflow.shell sets passive)')}")
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
+          f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', 'unset')} (mpsflow sets 100000 when both are unset)")
     for res in sizes:
         for lin in a.linear:
             for pc in (a.precond if lin == "cg" else [None]):

@@ -124,7 +124,8 @@ def main(argv=None) -> int:
     load = os.getloadavg()
     print(f"bench_sph: pysph_dam_break_2d, WCSPH, {end:g} s simulated x {a.repeat}; numba threads "
           f"{numba.get_num_threads()}, {os.cpu_count()} cores, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, "
-          f"{time.strftime('%Y-%m-%d %H:%M')}")
+          f"{time.strftime('%Y-%m-%d %H:%M')}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')} "
+          f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', 'unset')}")
     t = time.perf_counter()
     w = one_run(0.002)  # compiles (or loads from the cache) every kernel
     jit = time.perf_counter() - t

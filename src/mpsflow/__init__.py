@@ -9,13 +9,17 @@ Python API::
 """
 import os
 
-# The compiled kernels (neighbour search, MPS operators, SPH passes, shells) use numba prange.
-# GNU OpenMP (numba's "omp" threading layer) spins at every parallel-region barrier by default;
-# when the partner thread is descheduled (cores shared with other processes) each region then
-# waits a scheduler time slice (cloth_hanging, 2 025 vertices, 2 threads: 250 ms instead of
-# 7-11 ms per step). Passive waiting unless the user chose a policy; it takes effect because
-# no OpenMP region has run when the package is imported.
-os.environ.setdefault("OMP_WAIT_POLICY", "passive")
+# How GNU OpenMP threads (numba's "omp" threading layer, used by every prange) wait at a parallel
+# region's barrier, unless the user chose (OMP_WAIT_POLICY or GOMP_SPINCOUNT). Measured on the
+# 2-core VM, 2026-12-12 (docs/performance.md, "Thread wait policy"):
+# - both cores free: a bounded spin (GOMP_SPINCOUNT=100000, then sleep) against sleeping at once
+#   (OMP_WAIT_POLICY=passive): WCSPH dam break 2.2-3.0 against 1.0 M particle-steps/s,
+#   cloth_hanging 8.1-10 against 11-19 ms per step;
+# - another process holding a core: the bounded spin costs 2x (cloth 35-39 against 18 ms per step),
+#   libgomp's unbounded active spin 40x. On a shared machine set OMP_WAIT_POLICY=passive.
+# Effective because no OpenMP region has run when the package is imported.
+if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+    os.environ["GOMP_SPINCOUNT"] = "100000"
 
 from .case import Case, list_cases, load_case  # noqa: E402
 from .errors import CaseError, SimulationError  # noqa: E402

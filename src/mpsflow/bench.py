@@ -149,6 +149,8 @@ def main(argv=None) -> int:
     plan = [p for p in plan if p[3] > 0 and (a.only is None or p[1] in a.only)]
     print(f"mpsflow bench{' --quick' if a.quick else ''}: {platform.machine()}, {os.cpu_count()} cores, "
           f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS', 'default')}, "
+          f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
+          f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', 'unset')}, "
           f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC")
     # start-up: a cold numba cache (empty folder) and then the warm default cache, smallest 2D size
     with tempfile.TemporaryDirectory() as cold:

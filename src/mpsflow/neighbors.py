@@ -188,31 +188,43 @@ def _max_disp2(pos, ref, period):
 
 # ----------------------------------------------------------------------------- fixed-row lists
 @nb.njit(cache=True, inline="always")
-def _scan_run(ps, pos, order, i, fi, full, q0, q1, dim, anyper, period, r2max, nbr, cap, w):
-    """Append to row i the candidates ps[q0:q1] (cell-sorted) within r2max; returns the new count."""
+def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, nbr, cap, w):
+    """Append to row i the candidates ps[q0:q1] (cell-sorted positions) within r2max of
+    (x0, x1, x2) = pos[i] (unused axes 0); returns the new count. The candidate's index is read
+    only for the ones inside the radius."""
     for q in range(q0, q1):
-        j = order[q]
-        if j == i or not (fi or full[j]):
-            continue
-        r2 = 0.0
-        for a in range(dim):
-            d = ps[q, a] - pos[i, a]
+        d = ps[q, 0] - x0
+        if anyper:
+            d = min_image(d, period[0])
+        r2 = d * d
+        if dim > 1:
+            d = ps[q, 1] - x1
             if anyper:
-                d = min_image(d, period[a])
+                d = min_image(d, period[1])
+            r2 += d * d
+        if dim > 2:
+            d = ps[q, 2] - x2
+            if anyper:
+                d = min_image(d, period[2])
             r2 += d * d
         if r2 < r2max:
-            if w < cap:
-                nbr[i, w] = j
-            w += 1
+            j = order[q]
+            if j != i:
+                if w < cap:
+                    nbr[i, w] = j
+                w += 1
     return w
 
 
 @nb.njit(cache=True, parallel=True)
 def _fill_rows(pos, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach):
     """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
-    caller grows it and fills again). Particles are visited in cell order and the candidates
-    of each stencil row are one contiguous run of the cell-sorted positions. A row i with
-    ``full[i]`` lists every particle within r2max; one without lists only the ``full`` ones."""
+    caller grows it and fills again). Particles are visited in cell order; ``order``/``start``
+    sort them by (cell, not full): cell c holds order[start[2c]:start[2c+2]], its ``full``
+    particles first, up to start[2c+1]. A row i with ``full[i]`` lists every particle within
+    r2max, scanning each stencil row as one contiguous run of the cell-sorted positions; one
+    without lists only the ``full`` ones and scans only the full part of each cell (a wall
+    particle far from the fluid tests no candidate at all)."""
     n, dim = pos.shape
     cap = nbr.shape[1]
     ps = np.empty((n, dim))
@@ -240,6 +252,9 @@ def _fill_rows(pos, cid, order, start, ncell, periodic, period, r2max, full, nbr
         c1 = c % n1
         c0 = c // n1
         fi = full[i]
+        x0 = pos[i, 0]
+        x1 = pos[i, 1] if dim > 1 else 0.0
+        x2 = pos[i, 2] if dim > 2 else 0.0
         w = 0
         for o0 in range(-r0, r0 + 1):
             k0 = c0 + o0
@@ -268,11 +283,23 @@ def _fill_rows(pos, cid, order, start, ncell, periodic, period, r2max, full, nbr
                     elif hi >= nl:
                         b0 = 0
                         b1 = hi - nl
-                w = _scan_run(ps, pos, order, i, fi, full, start[base + a0], start[base + a1 + 1], dim, anyper,
-                              period, r2max, nbr, cap, w)
-                if b1 >= b0:
-                    w = _scan_run(ps, pos, order, i, fi, full, start[base + b0], start[base + b1 + 1], dim, anyper,
-                                  period, r2max, nbr, cap, w)
+                if fi:
+                    w = _scan_run(ps, order, i, x0, x1, x2, start[2 * (base + a0)], start[2 * (base + a1 + 1)],
+                                  dim, anyper, period, r2max, nbr, cap, w)
+                    if b1 >= b0:
+                        w = _scan_run(ps, order, i, x0, x1, x2, start[2 * (base + b0)], start[2 * (base + b1 + 1)],
+                                      dim, anyper, period, r2max, nbr, cap, w)
+                else:
+                    for cc in range(a0, a1 + 1):
+                        q = 2 * (base + cc)
+                        if start[q + 1] > start[q]:
+                            w = _scan_run(ps, order, i, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
+                                          r2max, nbr, cap, w)
+                    for cc in range(b0, b1 + 1):
+                        q = 2 * (base + cc)
+                        if start[q + 1] > start[q]:
+                            w = _scan_run(ps, order, i, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
+                                          r2max, nbr, cap, w)
         cnt[i] = w
 
 
@@ -306,7 +333,9 @@ class FixedNeighborList:
         elif self.full.shape[0] != n:
             self.full = np.ones(n, np.bool_)
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
-        order, start = _bin(cid, int(np.prod(self.ncell)))
+        # sorted by (cell, not full): a stable sort, so with the fluid numbered first (geometry does)
+        # the order is the plain cell order and the rows are the same as before this split
+        order, start = _bin(2 * cid + (~self.full), 2 * int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
         cap = self.nbr.shape[1]
         if self.nbr.shape[0] != n:
