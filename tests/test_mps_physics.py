@@ -40,6 +40,27 @@ def test_hydrostatic_mean_bottom_pressure(hydrostatic):
     _conserved(res, case)
 
 
+def test_still_water_scheme_holds_the_hydrostatic_pressure_to_one_percent():
+    """The opt-in still-water scheme (renormalised interior gradient, mixed source with relaxation
+    0.05, dynamic stabilisation at 0.99 l0; docs/pressure-study.md): over 0.4-1.0 s the bottom
+    pressure stays within 2% of rho g H with a standard deviation <= 1% of it (the default scheme:
+    4-9%; the reference C++ code: 5.6%)."""
+    case = mpsflow.load_case("hydrostatic_2d", QUIET + [
+        "particles.spacing=0.02", "time.end=1.0", "output.interval=0.5", "solver.gradient=renormalised_interior",
+        "solver.source=mixed", "solver.mixed_relaxation=0.05", "solver.dynamic_stabilization=0.99"])
+    res = mpsflow.run(case)
+    t = res.probes["time"]
+    p = res.probes["bottom"] / (case.fluid.density * 9.81 * 0.5)
+    w = (t >= 0.4) & (t <= 1.0)
+    mean, std = p[w].mean(), p[w].std()
+    print(f"\nhydrostatic_2d (l0 = 0.02, still-water scheme): bottom p 0.4-1.0 s mean {mean:.4f} rho g H, "
+          f"std {100 * std:.2f}%")
+    assert w.sum() > 100
+    assert abs(mean - 1.0) <= 0.02
+    assert std <= 0.01
+    _conserved(res, case)
+
+
 def test_hydrostatic_pressure_grows_as_rho_g_depth(hydrostatic):
     """Time-averaged probes at mid-depth and at the bottom: p = rho g (H - y).
 

@@ -76,3 +76,34 @@ def test_neighbor_list_matches_brute_force_and_periodic_images():
         want = set(np.flatnonzero((r[i] < 0.12) & (np.arange(400) != i)))
         got = set(nl.idx[nl.ptr[i]:nl.ptr[i + 1]].tolist())
         assert got == want
+
+
+def test_renormalised_gradient_is_exact_for_linear_fields_on_disordered_particles():
+    l0 = 0.01
+    rng = np.random.default_rng(3)
+    pos = lattice(2, 13, l0) + 0.15 * l0 * rng.standard_normal((169, 2))
+    re = 2.1 * l0
+    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.0)
+    nl.build(pos)
+    n0, _ = op.lattice_constants(2, re, l0)
+    a = np.array([3.0, -2.0])
+    phi = pos @ a + 7.0
+    every = np.ones(len(pos), bool)
+    g = op.gradient_renormalised(pos, phi, nl.ptr, nl.idx, re, 2 / n0, every, every, np.zeros(2))
+    assert np.abs(g - a).max() < 1e-9  # everywhere, edges and corners included
+
+
+def test_dynamic_stabilization_restores_a_close_pair_and_conserves_momentum():
+    """DS (Tsuruta, Khayyer & Gotoh 2013): a pair at 0.6 l0 is put at d_DS = 0.9 l0 in one step
+    with equal and opposite velocity changes; a particle beyond d_DS is untouched."""
+    l0 = 0.01
+    pos = np.array([[0.0, 0.0], [0.6 * l0, 0.0], [3 * l0, 0.0]])
+    vel = np.zeros((3, 2))
+    nl = NeighborList(pos.min(0) - 2.1 * l0, pos.max(0) + 2.1 * l0, 2.1 * l0, 0.0)
+    nl.build(pos)
+    moving = np.ones(3, bool)
+    n = op.dynamic_stabilization(pos, vel, nl.ptr, nl.idx, 0.9 * l0, moving, ~moving, 1e-3, np.zeros(2))
+    assert n == 2
+    assert abs(np.linalg.norm(pos[1] - pos[0]) - 0.9 * l0) < 1e-15
+    assert np.abs(vel.sum(0)).max() < 1e-12
+    assert np.all(vel[2] == 0.0)

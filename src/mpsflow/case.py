@@ -147,6 +147,15 @@ class Solver(_Section):
     # pressure noise from 22% to 3-4% of rho g H and the mean error from 3% to < 1%, and moves the
     # dam-break front by < 0.3% (docs/pressure-study.md)
     shifting: float = Field(default=0.02, ge=0, le=1.0)
+    # pressure gradient of the velocity correction: "min" (eq 19 with P^_i = min_j P_j, Koshizuka &
+    # Oka); "renormalised_interior": (P_j - P_i) times the inverse moment matrix (exact for a linear
+    # P at any positions) off the free-surface layer, "min" in it (docs/pressure-study.md)
+    gradient: Literal["min", "renormalised_interior"] = "min"
+    # dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013): pairs closer than this many l0 get the
+    # momentum-conserving velocity change that restores the distance in one step; 0 = off. With
+    # gradient = "renormalised_interior", source = "mixed", mixed_relaxation = 0.05 and 0.99 it holds
+    # still water to 0.4% noise up to 1 s, but it carries part of an impact's load
+    dynamic_stabilization: float = Field(default=0.0, ge=0, le=1.5)
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)

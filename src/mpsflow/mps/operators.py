@@ -382,3 +382,114 @@ def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
         if db > 1e-6 * tr ** dim:
             out[i] = da / db
     return out
+
+
+@nb.njit(cache=True, parallel=True)
+def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
+    """First-order corrected (renormalised) gradient model:
+    <grad phi>_i = L_i (d/n0) sum_j (phi_j - phi_i) r_ij / |r_ij|^2 w(r_ij),
+    L_i = [(d/n0) sum_j w(r_ij) r_ij (x) r_ij / |r_ij|^2]^-1 over the ``src`` neighbours within re
+    (Randles & Libersky 1996; the MPS form of Khayyer & Gotoh 2011's corrective matrix, used in
+    ISPH by Lind et al. 2012). Exact for linear fields on any arrangement. Where the moment matrix
+    is near singular (det < 1e-3 of its lattice value, e.g. an isolated particle) L_i = I (eq 19)."""
+    n, dim = pos.shape
+    out = np.zeros((n, dim))
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        d = np.empty(dim)
+        g = np.zeros(dim)
+        m = np.zeros((dim, dim))
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                dd = min_image(pos[j, a] - pos[i, a], period[a])
+                d[a] = dd
+                r2 += dd * dd
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            f = (phi[j] - phi[i]) * w / r2
+            for a in range(dim):
+                g[a] += f * d[a]
+                for b in range(dim):
+                    m[a, b] += coef * w * d[a] * d[b] / r2
+        for a in range(dim):
+            g[a] *= coef
+        det = np.linalg.det(m)
+        if det > 1e-3:
+            c = np.linalg.solve(m, g)
+            for a in range(dim):
+                out[i, a] = c[a]
+        else:
+            for a in range(dim):
+                out[i, a] = g[a]
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def near_mask(pos, ptr, idx, re, marked, dst, period):
+    """``dst`` particles that are ``marked`` or have a ``marked`` neighbour within re (e.g. the
+    free-surface layer: the surface particles and the particles next to them)."""
+    n, dim = pos.shape
+    out = np.zeros(n, np.bool_)
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        if marked[i]:
+            out[i] = True
+            continue
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not marked[j]:
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                dd = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += dd * dd
+            if r2 < re * re:
+                out[i] = True
+                break
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period):
+    """Dynamic stabilisation (DS, Tsuruta, Khayyer & Gotoh 2013, Comput. Fluids 82), pair-wise
+    form: for each pair closer than ``dist`` the velocity change that restores the pair distance
+    within one step, shared by mass, du_i = -sum_j m_j/(m_i + m_j) (dist - r_ij)/dt e_ij
+    (e_ij = r_ij/|r_ij|, r_ij = r_j - r_i; m_j/(m_i+m_j) = 1/2 between ``moving`` particles
+    of equal mass, 1 against a ``solid`` one). Jacobi-style (the old positions only); positions
+    move by dt du. Momentum is conserved between moving particles. Returns the number of pairs."""
+    n, dim = pos.shape
+    du = np.zeros((n, dim))
+    hits = np.zeros(n, np.int64)
+    for i in nb.prange(n):
+        if not moving[i]:
+            continue
+        e = np.empty(dim)
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not (moving[j] or solid[j]):
+                continue
+            r2 = 0.0
+            for a in range(dim):
+                dd = min_image(pos[j, a] - pos[i, a], period[a])
+                e[a] = dd
+                r2 += dd * dd
+            if r2 >= dist * dist or r2 == 0.0:
+                continue
+            r = np.sqrt(r2)
+            f = (0.5 if moving[j] else 1.0) * (dist - r) / dt / r
+            for a in range(dim):
+                du[i, a] -= f * e[a]
+            hits[i] += 1
+    for i in nb.prange(n):
+        if moving[i]:
+            for a in range(dim):
+                vel[i, a] += du[i, a]
+                pos[i, a] += du[i, a] * dt
+    return hits.sum()

@@ -203,12 +203,24 @@ class MPSSimulation(ParticleSimulation):
         self.timers["ppe_solve"] += _time.perf_counter() - t
         return p, surface
 
-    def correction(self, pos, p, dt):
-        """Velocity modifier V' = -(tau/rho0) <grad P>_{U*} (eqs 26, 31, gradient model eq 19)."""
+    def correction(self, pos, p, dt, surface=None):
+        """Velocity modifier V' = -(tau/rho0) <grad P*>_{U*} (eqs 26, 31). Gradient model by
+        ``solver.gradient``: eq 19 with the P^ = min floor (default), or the renormalised
+        (moment-matrix corrected) eq 19 off the free-surface layer (``surface`` and its neighbours
+        within re) with the P^ floor in that layer."""
         t = _time.perf_counter()
         ptr, idx = self.nlist.ptr, self.nlist.idx
-        g = op.gradient(pos, p, ptr, idx, self.re_g, self.grad_coef, self._carries_pressure, self.fluid,
-                        self.period, True)
+        src, dst = self._carries_pressure, self.fluid
+        if self.case.solver.gradient == "renormalised_interior":
+            # renormalised away from the free surface; eq 19 with the P^ floor in the surface layer
+            if surface is None:
+                surface = np.zeros(self.n, np.bool_)
+            layer = op.near_mask(pos, ptr, idx, self.re_g, surface, dst, self.period)
+            g = op.gradient_renormalised(pos, p, ptr, idx, self.re_g, self.grad_coef, src, dst & ~layer,
+                                         self.period)
+            g += op.gradient(pos, p, ptr, idx, self.re_g, self.grad_coef, src, dst & layer, self.period, True)
+        else:
+            g = op.gradient(pos, p, ptr, idx, self.re_g, self.grad_coef, src, dst, self.period, True)
         self.timers["operators"] += _time.perf_counter() - t
         return -(dt / self.rho0) * g
 
@@ -249,11 +261,15 @@ class MPSSimulation(ParticleSimulation):
         n_star = op.number_density(pos, ptr, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
         p, surface = self.pressure_equation(pos, vel, dt, n_star, self.pressure)  # warm start: last P
-        dv = self.correction(pos, p, dt)
+        dv = self.correction(pos, p, dt, surface)
         f = self.fluid
         dv[~f] = 0.0
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
+        if s.dynamic_stabilization > 0:  # Tsuruta, Khayyer & Gotoh 2013
+            ptr, idx = self._neighbors(pos)
+            op.dynamic_stabilization(pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, f,
+                                     self._carries_pressure | self.dummy, dt, self.period)
         if s.shifting > 0:
             self.shift(pos)
         self.walls.apply(pos, vel, f)
