@@ -156,6 +156,7 @@ class Solver(_Section):
     # gradient = "renormalised_interior", source = "mixed", mixed_relaxation = 0.05 and 0.99 it holds
     # still water to 0.4% noise up to 1 s, but it carries part of an impact's load
     dynamic_stabilization: float = Field(default=0.0, ge=0, le=1.5)
+    dynamic_stabilization_strength: float = Field(default=1.0, gt=0, le=1.0)  # fraction of the deficit restored per step
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)

@@ -457,7 +457,7 @@ def near_mask(pos, ptr, idx, re, marked, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period):
+def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period, strength=1.0):
     """Dynamic stabilisation (DS, Tsuruta, Khayyer & Gotoh 2013, Comput. Fluids 82), pair-wise
     form: for each pair closer than ``dist`` the velocity change that restores the pair distance
     within one step, shared by mass, du_i = -sum_j m_j/(m_i + m_j) (dist - r_ij)/dt e_ij
@@ -483,7 +483,7 @@ def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period):
             if r2 >= dist * dist or r2 == 0.0:
                 continue
             r = np.sqrt(r2)
-            f = (0.5 if moving[j] else 1.0) * (dist - r) / dt / r
+            f = strength * (0.5 if moving[j] else 1.0) * (dist - r) / dt / r
             for a in range(dim):
                 du[i, a] -= f * e[a]
             hits[i] += 1

@@ -269,7 +269,8 @@ class MPSSimulation(ParticleSimulation):
         if s.dynamic_stabilization > 0:  # Tsuruta, Khayyer & Gotoh 2013
             ptr, idx = self._neighbors(pos)
             op.dynamic_stabilization(pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, f,
-                                     self._carries_pressure | self.dummy, dt, self.period)
+                                     self._carries_pressure | self.dummy, dt, self.period,
+                                     s.dynamic_stabilization_strength)
         if s.shifting > 0:
             self.shift(pos)
         self.walls.apply(pos, vel, f)
