@@ -133,6 +133,20 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
     return out
 
 
+@nb.njit(cache=True, inline="always")
+def close_separation(pos, i, j, period, dist, e):
+    """e = r_j - r_i (minimum image); returns |e| when 0 < |e| < dist, else 0 (the pair test of
+    the collision model and of dynamic stabilisation)."""
+    r2 = 0.0
+    for a in range(e.shape[0]):
+        dd = min_image(pos[j, a] - pos[i, a], period[a])
+        e[a] = dd
+        r2 += dd * dd
+    if r2 >= dist * dist or r2 == 0.0:
+        return 0.0
+    return np.sqrt(r2)
+
+
 @nb.njit(cache=True, parallel=True)
 def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
     """Collision model: particles of ``moving`` closer than ``dist`` and approaching exchange
@@ -150,14 +164,9 @@ def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
             j = idx[q]
             if not (moving[j] or solid[j]):
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                e[a] = dd
-                r2 += dd * dd
-            if r2 >= dist * dist or r2 == 0.0:
+            r = close_separation(pos, i, j, period, dist, e)
+            if r == 0.0:
                 continue
-            r = np.sqrt(r2)
             vn = 0.0
             for a in range(dim):
                 e[a] /= r
@@ -475,14 +484,9 @@ def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period, s
             j = idx[q]
             if not (moving[j] or solid[j]):
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                e[a] = dd
-                r2 += dd * dd
-            if r2 >= dist * dist or r2 == 0.0:
+            r = close_separation(pos, i, j, period, dist, e)
+            if r == 0.0:
                 continue
-            r = np.sqrt(r2)
             f = strength * (0.5 if moving[j] else 1.0) * (dist - r) / dt / r
             for a in range(dim):
                 du[i, a] -= f * e[a]
