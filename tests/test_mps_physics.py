@@ -34,31 +34,35 @@ def test_hydrostatic_mean_bottom_pressure(hydrostatic):
     settled = t >= 0.5
     mean, std = p[settled].mean(), p[settled].std()
     print(f"\nhydrostatic_2d (l0 = 0.01, default scheme): bottom p mean {mean:.4f} rho g H, std {100 * std:.2f}%")
-    assert abs(mean - 1.0) <= 0.02
-    # the reference C++ code (MPS-Basic) measured 5.6% on this kind of machine
-    assert std <= 0.056
-    _conserved(res, case)
-
-
-def test_still_water_scheme_holds_the_hydrostatic_pressure_to_one_percent():
-    """The opt-in still-water scheme (renormalised interior gradient, mixed source with relaxation
-    0.05, dynamic stabilisation at 0.99 l0; docs/pressure-study.md): over 0.4-1.0 s the bottom
-    pressure stays within 2% of rho g H with a standard deviation <= 1% of it (the default scheme:
-    4-9%; the reference C++ code: 5.6%)."""
-    case = mpsflow.load_case("hydrostatic_2d", QUIET + [
-        "particles.spacing=0.02", "time.end=1.0", "output.interval=0.5", "solver.gradient=renormalised_interior",
-        "solver.source=mixed", "solver.mixed_relaxation=0.05", "solver.dynamic_stabilization=0.99"])
-    res = mpsflow.run(case)
-    t = res.probes["time"]
-    p = res.probes["bottom"] / (case.fluid.density * 9.81 * 0.5)
-    w = (t >= 0.4) & (t <= 1.0)
-    mean, std = p[w].mean(), p[w].std()
-    print(f"\nhydrostatic_2d (l0 = 0.02, still-water scheme): bottom p 0.4-1.0 s mean {mean:.4f} rho g H, "
-          f"std {100 * std:.2f}%")
-    assert w.sum() > 100
-    assert abs(mean - 1.0) <= 0.02
+    # issue 3's target: mean within 1%, standard deviation <= 1% of rho g H after settling (the
+    # reference C++ code, MPS-Basic, measured 5.6% on this kind of machine)
+    assert abs(mean - 1.0) <= 0.01
     assert std <= 0.01
     _conserved(res, case)
+
+
+def test_still_water_at_the_coarser_spacing_and_koshizuka_oka_for_comparison():
+    """At l0 = 0.02 m the default scheme (mixed source, renormalised interior gradient, dynamic
+    stabilisation; docs/pressure-study.md) keeps the bottom pressure within 2% of rho g H with a
+    standard deviation <= 1% over 0.4-1.0 s; Koshizuka & Oka's scheme with shifting (the default
+    until the fourth session) does not (measured 6.5%)."""
+    out = {}
+    for name, extra in [("default", []), ("K&O + shifting", ['solver.source="number_density"', 'solver.gradient="min"',
+                                                             "solver.dynamic_stabilization=0.0"])]:
+        case = mpsflow.load_case("hydrostatic_2d", QUIET + ["particles.spacing=0.02", "time.end=1.0",
+                                                            "output.interval=0.5"] + extra)
+        res = mpsflow.run(case)
+        t = res.probes["time"]
+        p = res.probes["bottom"] / (case.fluid.density * 9.81 * 0.5)
+        w = (t >= 0.4) & (t <= 1.0)
+        assert w.sum() > 100
+        out[name] = (p[w].mean(), p[w].std())
+        print(f"\nhydrostatic_2d (l0 = 0.02, {name}): bottom p 0.4-1.0 s mean {out[name][0]:.4f} rho g H, "
+              f"std {100 * out[name][1]:.2f}%")
+        _conserved(res, case)
+    mean, std = out["default"]
+    assert abs(mean - 1.0) <= 0.02 and std <= 0.01
+    assert out["K&O + shifting"][1] > 2 * std
 
 
 def test_hydrostatic_pressure_grows_as_rho_g_depth(hydrostatic):

@@ -139,9 +139,12 @@ class Solver(_Section):
     # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"
     # (Tanaka & Masunaga 2010: velocity divergence of V* plus mixed_relaxation times the density error)
     # "deformation" (seed eq 28): Rho* = rho0 / det(dU*/dU[n]) from a least-squares fit, plus the
-    # same mixed_relaxation drift term
-    source: Literal["number_density", "mixed", "deformation"] = "number_density"
-    mixed_relaxation: float = Field(default=0.01, ge=0, le=1.0)
+    # same mixed_relaxation drift term. The defaults (mixed, 0.1, with the gradient and the dynamic
+    # stabilisation below) were chosen on measurements (docs/pressure-study.md, fourth session):
+    # hydrostatic_2d bottom pressure 0.997 +- 0.80% rho g H over 1-2 s (Koshizuka & Oka's scheme
+    # with shifting: 3-6%), Lobovsky's P1 plateau -13% (K&O: +29%)
+    source: Literal["number_density", "mixed", "deformation"] = "mixed"
+    mixed_relaxation: float = Field(default=0.1, ge=0, le=1.0)
     # particle shifting coefficient A (dr = -A l0^2 grad n / n0 each step, Lind et al. 2012 in
     # number-density form; 0 = off). Not in the seed: measured on hydrostatic_2d it cuts the bottom
     # pressure noise from 22% to 3-4% of rho g H and the mean error from 3% to < 1%, and moves the
@@ -150,13 +153,13 @@ class Solver(_Section):
     # pressure gradient of the velocity correction: "min" (eq 19 with P^_i = min_j P_j, Koshizuka &
     # Oka); "renormalised_interior": (P_j - P_i) times the inverse moment matrix (exact for a linear
     # P at any positions) off the free-surface layer, "min" in it (docs/pressure-study.md)
-    gradient: Literal["min", "renormalised_interior"] = "min"
-    # dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013): pairs closer than this many l0 get the
-    # momentum-conserving velocity change that restores the distance in one step; 0 = off. With
-    # gradient = "renormalised_interior", source = "mixed", mixed_relaxation = 0.05 and 0.99 it holds
-    # still water to 0.4% noise up to 1 s, but it carries part of an impact's load
-    dynamic_stabilization: float = Field(default=0.0, ge=0, le=1.5)
-    dynamic_stabilization_strength: float = Field(default=1.0, gt=0, le=1.0)  # fraction of the deficit restored per step
+    gradient: Literal["min", "renormalised_interior"] = "renormalised_interior"
+    # dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013): pairs closer than this many l0 get a
+    # momentum-conserving velocity change that restores ``dynamic_stabilization_strength`` of the
+    # distance deficit in one step (1 = Tsuruta's full restoration); 0 = off. The square particle
+    # lattice is unstable to rows sliding past each other (docs/pressure-study.md); this holds it.
+    dynamic_stabilization: float = Field(default=0.99, ge=0, le=1.5)
+    dynamic_stabilization_strength: float = Field(default=0.3, gt=0, le=1.0)
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)

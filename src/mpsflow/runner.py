@@ -348,15 +348,17 @@ class _Run:
     # ------------------------------------------------------------------ the loop
     def _check(self, dt: float) -> None:
         sim = self.sim
+        # the Courant guard first: a step that moved a particle out of the domain usually did so
+        # because dt was too large for its speed, and that is the message to act on
+        check_courant = getattr(sim, "check_courant", None)
+        if check_courant is not None:
+            check_courant(dt)
         try:
             sim.check()
         except RuntimeError as e:  # a method's own check (shell) that is not a SimulationError yet
             if isinstance(e, SimulationError):
                 raise
             raise SimulationError(str(e).splitlines()[0]) from None
-        check_courant = getattr(sim, "check_courant", None)
-        if check_courant is not None:
-            check_courant(dt)
 
     def _fail(self, err: SimulationError) -> SimulationError:
         """The run went wrong: keep the state for inspection, say where it is."""

@@ -4,8 +4,11 @@
     U* = U[n] + tau V*                               (eq 24)
     collision of particles closer than 0.5 l0
     solve eq 41 for P* at U* (free surface: n* < beta n0 -> P* = 0)
-    V' = -(tau/rho0) <grad P*>_{U*}                  (eqs 26, 31; gradient model eq 19)
+    V' = -(tau/rho0) <grad P*>_{U*}                  (eqs 26, 31; gradient model eq 19, by default
+                                                      moment-corrected off the free-surface layer)
     V[n+1] = V* + V',  U[n+1] = U* + tau V'          (eqs 25, 27)
+    dynamic stabilisation of pairs closer than 0.99 l0, particle shifting (not in the seed: they
+    hold the particle lattice, whose row-sliding mode is unstable; docs/pressure-study.md)
 """
 from __future__ import annotations
 

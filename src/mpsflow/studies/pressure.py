@@ -25,13 +25,15 @@ from .. import load_case, run
 from ..errors import SimulationError
 from ..validation import impact_metrics, lobovsky_pressure
 
+# Koshizuka & Oka's scheme: number-density source, eq 19 with the P^ floor, no stabilisation
+KO = ['solver.source="number_density"', 'solver.gradient="min"', "solver.dynamic_stabilization=0.0"]
 SCHEMES = {
-    "standard": ["solver.shifting=0.0"],
-    "shifting": ["solver.shifting=0.02"],
-    "deformation": ["solver.shifting=0.0", 'solver.source="deformation"'],
-    "deformation+shifting": ["solver.shifting=0.02", 'solver.source="deformation"'],
-    "mixed+shifting": ["solver.shifting=0.02", 'solver.source="mixed"'],
-    "default": [],
+    "standard": KO + ["solver.shifting=0.0"],
+    "shifting": KO + ["solver.shifting=0.02"],  # the default until the fourth session
+    "deformation": KO + ["solver.shifting=0.0", 'solver.source="deformation"', "solver.mixed_relaxation=0.01"],
+    "deformation+shifting": KO + ["solver.shifting=0.02", 'solver.source="deformation"', "solver.mixed_relaxation=0.01"],
+    "mixed+shifting": KO + ["solver.shifting=0.02", 'solver.source="mixed"', "solver.mixed_relaxation=0.01"],
+    "default": [],  # mixed source 0.1, renormalised interior gradient, dynamic stabilisation 0.99 l0 at 0.3
 }
 QUIET = ["output.progress=false", "output.animation=false", "output.vtu=false"]
 
