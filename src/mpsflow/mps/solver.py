@@ -40,7 +40,8 @@ class MPSSimulation(ParticleSimulation):
         self.number_density = op.number_density(self.pos, self.nlist.ptr, self.nlist.idx, self.re_n, self.period)
         self.free_surface = np.zeros(self.n, bool)
         self.pressure_temporal = np.zeros(self.n)
-        self.stats = {"ppe_iterations": [], "negative_clamped": 0, "collisions": 0, "floating_clusters": 0}
+        self.stats = {"ppe_iterations": [], "negative_clamped": 0, "collisions": 0, "floating_clusters": 0,
+                      "ds_pairs": 0}
         self.timers = {"neighbors": 0.0, "operators": 0.0, "ppe_assembly": 0.0, "ppe_solve": 0.0}
         self._carries_pressure = self.fluid | self.wall
         self._everyone = np.ones(self.n, np.bool_)
@@ -208,9 +209,9 @@ class MPSSimulation(ParticleSimulation):
 
     def correction(self, pos, p, dt, surface=None):
         """Velocity modifier V' = -(tau/rho0) <grad P*>_{U*} (eqs 26, 31). Gradient model by
-        ``solver.gradient``: eq 19 with the P^ = min floor (default), or the renormalised
-        (moment-matrix corrected) eq 19 off the free-surface layer (``surface`` and its neighbours
-        within re) with the P^ floor in that layer."""
+        ``solver.gradient``: "min", eq 19 with the P^ = min floor (Koshizuka & Oka), or
+        "renormalised_interior" (the default), the moment-matrix corrected eq 19 off the
+        free-surface layer (``surface`` and its neighbours within re), the P^ floor in that layer."""
         t = _time.perf_counter()
         ptr, idx = self.nlist.ptr, self.nlist.idx
         src, dst = self._carries_pressure, self.fluid
@@ -271,9 +272,11 @@ class MPSSimulation(ParticleSimulation):
         pos[f] += dt * dv[f]  # eqs 25, 27
         if s.dynamic_stabilization > 0:  # Tsuruta, Khayyer & Gotoh 2013
             ptr, idx = self._neighbors(pos)
-            op.dynamic_stabilization(pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, f,
-                                     self._carries_pressure | self.dummy, dt, self.period,
-                                     s.dynamic_stabilization_strength)
+            t = _time.perf_counter()
+            self.stats["ds_pairs"] += int(op.dynamic_stabilization(
+                pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, f, self._carries_pressure | self.dummy, dt,
+                self.period, s.dynamic_stabilization_strength))
+            self.timers["operators"] += _time.perf_counter() - t
         if s.shifting > 0:
             self.shift(pos)
         self.walls.apply(pos, vel, f)
@@ -310,6 +313,7 @@ class MPSSimulation(ParticleSimulation):
             "ppe_iterations_max": int(np.max(it)),
             "negative_pressure_clamped": self.stats["negative_clamped"],
             "collisions": self.stats["collisions"],
+            "dynamic_stabilization_pairs": self.stats["ds_pairs"],  # pair corrections summed over the steps
             "floating_clusters_anchored": self.stats["floating_clusters"],
             "n0": self.n0, "n0_laplacian": self.n0_l, "lambda": self.lam,
             "time_split_s": dict(self.timers),
