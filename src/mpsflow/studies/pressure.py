@@ -112,9 +112,11 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     img = docs / "img"
     img.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(8, 4))
-    for h in hyd:
+    for h in hyd:  # the default on top and darker: the noisy schemes would hide it
         if "t" in h:
-            ax.plot(h["t"], h["p"], lw=0.7, label=h["scheme"])
+            top = h["scheme"] == "default"
+            ax.plot(h["t"], h["p"], lw=1.2 if top else 0.6, alpha=1.0 if top else 0.5, zorder=3 if top else 2,
+                    color="k" if top else None, label=h["scheme"])
     ax.axhline(1.0, color="k", lw=0.8)
     ax.set_xlabel("t [s]")
     ax.set_ylabel("bottom p / (ρ g H)")
