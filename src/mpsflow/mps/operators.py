@@ -21,6 +21,17 @@ def weight(r, re):
     return 0.0
 
 
+@nb.njit(cache=True, inline="always")
+def separation(pos, i, j, period, d):
+    """d = r_j - r_i (minimum image, written into d); returns |d|^2."""
+    r2 = 0.0
+    for a in range(d.shape[0]):
+        dd = min_image(pos[j, a] - pos[i, a], period[a])
+        d[a] = dd
+        r2 += dd * dd
+    return r2
+
+
 def lattice_constants(dim: int, re: float, spacing: float = 1.0) -> tuple[float, float]:
     """Reference number density n0 = sum_j w(|r_j|) and lambda (seed eq 18) on a full lattice.
 
@@ -117,11 +128,7 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
             j = idx[q]
             if not src[j]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                d[a] = dd
-                r2 += dd * dd
+            r2 = separation(pos, i, j, period, d)
             w = weight(np.sqrt(r2), re)
             if w == 0.0:
                 continue
@@ -137,11 +144,7 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
 def close_separation(pos, i, j, period, dist, e):
     """e = r_j - r_i (minimum image); returns |e| when 0 < |e| < dist, else 0 (the pair test of
     the collision model and of dynamic stabilisation)."""
-    r2 = 0.0
-    for a in range(e.shape[0]):
-        dd = min_image(pos[j, a] - pos[i, a], period[a])
-        e[a] = dd
-        r2 += dd * dd
+    r2 = separation(pos, i, j, period, e)
     if r2 >= dist * dist or r2 == 0.0:
         return 0.0
     return np.sqrt(r2)
@@ -290,11 +293,7 @@ def gradient_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, period):
             j = idx[q]
             if not src[j]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                d[a] = dd
-                r2 += dd * dd
+            r2 = separation(pos, i, j, period, d)
             w = weight(np.sqrt(r2), re)
             if w == 0.0:
                 continue
@@ -330,11 +329,7 @@ def number_density_gradient(pos, ptr, idx, re, src, dst, period):
             j = idx[q]
             if not src[j]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                d[a] = dd
-                r2 += dd * dd
+            r2 = separation(pos, i, j, period, d)
             if r2 >= re * re or r2 == 0.0:
                 continue
             f = re / (r2 * np.sqrt(r2))
@@ -413,11 +408,7 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
             j = idx[q]
             if not src[j]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                d[a] = dd
-                r2 += dd * dd
+            r2 = separation(pos, i, j, period, d)
             w = weight(np.sqrt(r2), re)
             if w == 0.0:
                 continue
