@@ -58,58 +58,19 @@ def _bin(cid, ncells):
 
 
 @nb.njit(cache=True, parallel=True)
-def _search(pos, cid, order, start, ncell, periodic, period, r2max, count_only, ptr, idx, active, reach):
-    n, dim = pos.shape
-    stride = np.ones(dim, np.int64)
-    for a in range(dim - 2, -1, -1):
-        stride[a] = stride[a + 1] * ncell[a + 1]
-    width = 2 * reach + 1
-    nstencil = width ** dim
+def _pack_rows(rows, cnt, active):
+    """CSR (ptr, idx) of the fixed-capacity rows ``rows[i, :cnt[i]]``; rows of particles
+    that are not ``active`` are left empty."""
+    n = cnt.shape[0]
+    ptr = np.zeros(n + 1, np.int64)
+    for i in range(n):
+        ptr[i + 1] = ptr[i] + (cnt[i] if active[i] else 0)
+    idx = np.empty(ptr[n], np.int64)
     for i in nb.prange(n):
-        if not active[i]:
-            if count_only:
-                ptr[i + 1] = 0
-            continue
-        # cell coordinates of i
-        c = cid[i]
-        ci = np.empty(dim, np.int64)
-        for a in range(dim - 1, -1, -1):
-            ci[a] = c % ncell[a]
-            c //= ncell[a]
-        cnt = 0
-        w = ptr[i] if not count_only else 0
-        for s in range(nstencil):
-            t = s
-            cc = 0
-            ok = True
-            for a in range(dim - 1, -1, -1):
-                off = t % width - reach
-                t //= width
-                k = ci[a] + off
-                if periodic[a]:
-                    k %= ncell[a]
-                elif k < 0 or k >= ncell[a]:
-                    ok = False
-                    break
-                cc += k * stride[a]
-            if not ok:
-                continue
-            for q in range(start[cc], start[cc + 1]):
-                j = order[q]
-                if j == i:
-                    continue
-                r2 = 0.0
-                for a in range(dim):
-                    d = min_image(pos[j, a] - pos[i, a], period[a])
-                    r2 += d * d
-                if r2 < r2max:
-                    if count_only:
-                        cnt += 1
-                    else:
-                        idx[w] = j
-                        w += 1
-        if count_only:
-            ptr[i + 1] = cnt
+        p0 = ptr[i]
+        for q in range(ptr[i + 1] - p0):
+            idx[p0 + q] = rows[i, q]
+    return ptr, idx
 
 
 class NeighborList:
@@ -144,6 +105,9 @@ class NeighborList:
         self.idx = np.zeros(0, np.int64)
         self._ref = None
         self.builds = 0
+        self._full = np.zeros(0, np.bool_)
+        self._cnt = np.zeros(0, np.int32)
+        self._rows = np.zeros((0, 32), np.int32)  # search buffer, grown to the longest row
 
     def build(self, pos: np.ndarray, active: np.ndarray | None = None) -> None:
         n = pos.shape[0]
@@ -151,17 +115,24 @@ class NeighborList:
             self.active = active
         elif getattr(self, "active", None) is None or self.active.shape[0] != n:
             self.active = np.ones(n, np.bool_)
+        # the search of FixedNeighborList (cell-sorted positions, one contiguous run of cells
+        # per stencil row) into fixed-capacity rows, then packed into CSR; every particle is
+        # "full" (lists every neighbour), inactive rows are emptied when packing
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
-        order, start = _bin(cid, int(np.prod(self.ncell)))
+        order, start = _bin(2 * cid, 2 * int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
-        ptr = np.zeros(n + 1, np.int64)
-        _search(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, True, ptr, self.idx,
-                self.active, self.reach)
-        np.cumsum(ptr, out=ptr)
-        idx = np.empty(ptr[-1], np.int64)
-        _search(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, False, ptr, idx,
-                self.active, self.reach)
-        self.ptr, self.idx = ptr, idx
+        if self._full.shape[0] != n:
+            self._full = np.ones(n, np.bool_)
+            self._cnt = np.empty(n, np.int32)
+            self._rows = np.empty((n, self._rows.shape[1]), np.int32)
+        while True:
+            _fill_rows(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, self._full,
+                       self._rows, self._cnt, self.reach)
+            most = int(self._cnt.max()) if n else 0
+            if most <= self._rows.shape[1]:
+                break
+            self._rows = np.empty((n, most + most // 4 + 4), np.int32)  # grow and fill again
+        self.ptr, self.idx = _pack_rows(self._rows, self._cnt, self.active)
         self._ref = pos.copy()
         self.builds += 1
 
