@@ -22,6 +22,58 @@ def weight(r, re):
 
 
 @nb.njit(cache=True, inline="always")
+def weight_r2(r2, re):
+    """The weight w from the squared distance r2: the same value as :func:`weight`, without
+    the square root for the neighbours outside re."""
+    if r2 < re * re:
+        return weight(np.sqrt(r2), re)
+    return 0.0
+
+
+CHUNKS = 256  # blocks of particles per parallel loop (enough to balance 16 threads)
+
+
+@nb.njit(cache=True, inline="always")
+def chunk_count(n):
+    """Number of blocks the parallel kernels cut ``n`` particles into: scratch arrays are
+    allocated once per block instead of once per particle (a heap allocation costs about
+    as much as a particle's whole neighbour loop)."""
+    return max(1, min(n, CHUNKS))
+
+
+@nb.njit(cache=True, inline="always")
+def solve_small_spd(m, g, det_min, out, i):
+    """out[i] = m^-1 g for the symmetric dim x dim (2 or 3) matrix m by its adjugate, if
+    det m > det_min; otherwise out[i] = g. Returns whether m was inverted."""
+    dim = g.shape[0]
+    if dim == 2:
+        det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+        if not det > det_min:
+            out[i, 0] = g[0]
+            out[i, 1] = g[1]
+            return False
+        out[i, 0] = (m[1, 1] * g[0] - m[0, 1] * g[1]) / det
+        out[i, 1] = (m[0, 0] * g[1] - m[1, 0] * g[0]) / det
+        return True
+    c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
+    c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
+    c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
+    det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
+    if not det > det_min:
+        for a in range(dim):
+            out[i, a] = g[a]
+        return False
+    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
+    c12 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
+    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
+    # m symmetric: adj(m) is symmetric with the cofactors c_ab
+    out[i, 0] = (c00 * g[0] + c01 * g[1] + c02 * g[2]) / det
+    out[i, 1] = (c01 * g[0] + c11 * g[1] + c12 * g[2]) / det
+    out[i, 2] = (c02 * g[0] + c12 * g[1] + c22 * g[2]) / det
+    return True
+
+
+@nb.njit(cache=True, inline="always")
 def separation(pos, i, j, period, d):
     """d = r_j - r_i (minimum image, written into d); returns |d|^2."""
     r2 = 0.0
@@ -62,7 +114,7 @@ def number_density(pos, ptr, idx, re, period):
             for a in range(dim):
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
-            s += weight(np.sqrt(r2), re)
+            s += weight_r2(r2, re)
         out[i] = s
     return out
 
@@ -87,7 +139,7 @@ def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
             for a in range(dim):
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
-            w = weight(np.sqrt(r2), re)
+            w = weight_r2(r2, re)
             if w == 0.0:
                 continue
             for c in range(k):
@@ -107,36 +159,39 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
     """
     n, dim = pos.shape
     out = np.zeros((n, dim))
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
-        d = np.empty(dim)  # per-thread scratch (allocated inside the parallel loop)
-        ref = phi[i]
-        if use_min:
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        d = np.empty(dim)  # scratch, one per block of particles
+        g = np.empty(dim)
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not dst[i]:
+                continue
+            ref = phi[i]
+            if use_min:
+                for q in range(ptr[i], ptr[i + 1]):
+                    j = idx[q]
+                    if not src[j] or phi[j] >= ref:
+                        continue
+                    r2 = 0.0
+                    for a in range(dim):
+                        dd = min_image(pos[j, a] - pos[i, a], period[a])
+                        r2 += dd * dd
+                    if r2 < re * re:
+                        ref = phi[j]
+            g[:] = 0.0
             for q in range(ptr[i], ptr[i + 1]):
                 j = idx[q]
-                if not src[j] or phi[j] >= ref:
+                if not src[j]:
                     continue
-                r2 = 0.0
+                r2 = separation(pos, i, j, period, d)
+                w = weight_r2(r2, re)
+                if w == 0.0:
+                    continue
+                f = (phi[j] - ref) * w / r2
                 for a in range(dim):
-                    dd = min_image(pos[j, a] - pos[i, a], period[a])
-                    r2 += dd * dd
-                if r2 < re * re:
-                    ref = phi[j]
-        g = np.zeros(dim)
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
-                continue
-            r2 = separation(pos, i, j, period, d)
-            w = weight(np.sqrt(r2), re)
-            if w == 0.0:
-                continue
-            f = (phi[j] - ref) * w / r2
+                    g[a] += f * d[a]
             for a in range(dim):
-                g[a] += f * d[a]
-        for a in range(dim):
-            out[i, a] = coef * g[a]
+                out[i, a] = coef * g[a]
     return out
 
 
@@ -159,26 +214,28 @@ def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
     n, dim = pos.shape
     newv = vel.copy()
     hits = np.zeros(n, np.int64)
-    for i in nb.prange(n):
-        if not moving[i]:
-            continue
-        e = np.empty(dim)  # per-thread scratch
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not (moving[j] or solid[j]):
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        e = np.empty(dim)
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not moving[i]:
                 continue
-            r = close_separation(pos, i, j, period, dist, e)
-            if r == 0.0:
-                continue
-            vn = 0.0
-            for a in range(dim):
-                e[a] /= r
-                vn += (vel[i, a] - vel[j, a]) * e[a]
-            if vn > 0.0:
-                imp = (1.0 + restitution) * vn * (0.5 if moving[j] else 1.0)
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not (moving[j] or solid[j]):
+                    continue
+                r = close_separation(pos, i, j, period, dist, e)
+                if r == 0.0:
+                    continue
+                vn = 0.0
                 for a in range(dim):
-                    newv[i, a] -= imp * e[a]
-                hits[i] += 1
+                    e[a] /= r
+                    vn += (vel[i, a] - vel[j, a]) * e[a]
+                if vn > 0.0:
+                    imp = (1.0 + restitution) * vn * (0.5 if moving[j] else 1.0)
+                    for a in range(dim):
+                        newv[i, a] -= imp * e[a]
+                    hits[i] += 1
     for i in nb.prange(n):
         if moving[i]:
             for a in range(dim):
@@ -204,7 +261,7 @@ def weighted_average(points, pos, values, re, src, period):
             for a in range(dim):
                 d = min_image(pos[i, a] - points[p, a], period[a])
                 r2 += d * d
-            w = weight(np.sqrt(r2), re)
+            w = weight_r2(r2, re)
             num[i] = w * values[i]
             den[i] = w
         s = den.sum()
@@ -219,25 +276,28 @@ def neighbor_offset(pos, ptr, idx, re, src, dst, period):
     Used by the distribution free-surface criterion (Khayyer et al. 2009; MPS-Basic)."""
     n, dim = pos.shape
     out = np.zeros(n)
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
-        s = np.zeros(dim)
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        s = np.empty(dim)
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not dst[i]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
-            if r2 < re * re:
+            s[:] = 0.0
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = 0.0
                 for a in range(dim):
-                    s[a] += min_image(pos[j, a] - pos[i, a], period[a])
-        t = 0.0
-        for a in range(dim):
-            t += s[a] * s[a]
-        out[i] = np.sqrt(t)
+                    d = min_image(pos[j, a] - pos[i, a], period[a])
+                    r2 += d * d
+                if r2 < re * re:
+                    for a in range(dim):
+                        s[a] += min_image(pos[j, a] - pos[i, a], period[a])
+            t = 0.0
+            for a in range(dim):
+                t += s[a] * s[a]
+            out[i] = np.sqrt(t)
     return out
 
 
@@ -261,7 +321,7 @@ def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
                 dot += (u[j, a] - u[i, a]) * d
-            w = weight(np.sqrt(r2), re)
+            w = weight_r2(r2, re)
             if w > 0.0:
                 s += dot * w / r2
         out[i] = coef * s
@@ -294,7 +354,7 @@ def gradient_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, period):
             if not src[j]:
                 continue
             r2 = separation(pos, i, j, period, d)
-            w = weight(np.sqrt(r2), re)
+            w = weight_r2(r2, re)
             if w == 0.0:
                 continue
             f = coef * w / r2
@@ -321,20 +381,22 @@ def number_density_gradient(pos, ptr, idx, re, src, dst, period):
     (r_ij = r_j - r_i)."""
     n, dim = pos.shape
     out = np.zeros((n, dim))
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
         d = np.empty(dim)
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not dst[i]:
                 continue
-            r2 = separation(pos, i, j, period, d)
-            if r2 >= re * re or r2 == 0.0:
-                continue
-            f = re / (r2 * np.sqrt(r2))
-            for a in range(dim):
-                out[i, a] += f * d[a]
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = separation(pos, i, j, period, d)
+                if r2 >= re * re or r2 == 0.0:
+                    continue
+                f = re / (r2 * np.sqrt(r2))
+                for a in range(dim):
+                    out[i, a] += f * d[a]
     return out
 
 
@@ -347,44 +409,48 @@ def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
     degenerate neighbourhood (det B ~ 0) gets det F = 1."""
     n, dim = pos_old.shape
     out = np.ones(n)
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
-        a = np.zeros((dim, dim))
-        b = np.zeros((dim, dim))
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        a = np.empty((dim, dim))
+        b = np.empty((dim, dim))
         d0 = np.empty(dim)
         d1 = np.empty(dim)
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not dst[i]:
                 continue
-            r2 = 0.0
+            a[:] = 0.0
+            b[:] = 0.0
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = 0.0
+                for k in range(dim):
+                    dd = min_image(pos_old[j, k] - pos_old[i, k], period[k])
+                    d0[k] = dd
+                    d1[k] = min_image(pos_new[j, k] - pos_new[i, k], period[k])
+                    r2 += dd * dd
+                w = weight_r2(r2, re)
+                if w == 0.0:
+                    continue
+                w /= r2  # scale-free fit (each neighbour weighs by direction, as eq 19)
+                for k in range(dim):
+                    for m in range(dim):
+                        a[k, m] += w * d1[k] * d0[m]
+                        b[k, m] += w * d0[k] * d0[m]
+            if dim == 2:
+                da = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
+                db = b[0, 0] * b[1, 1] - b[0, 1] * b[1, 0]
+            else:
+                da = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+                      + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+                db = (b[0, 0] * (b[1, 1] * b[2, 2] - b[1, 2] * b[2, 1]) - b[0, 1] * (b[1, 0] * b[2, 2] - b[1, 2] * b[2, 0])
+                      + b[0, 2] * (b[1, 0] * b[2, 1] - b[1, 1] * b[2, 0]))
+            tr = 0.0
             for k in range(dim):
-                dd = min_image(pos_old[j, k] - pos_old[i, k], period[k])
-                d0[k] = dd
-                d1[k] = min_image(pos_new[j, k] - pos_new[i, k], period[k])
-                r2 += dd * dd
-            w = weight(np.sqrt(r2), re)
-            if w == 0.0:
-                continue
-            w /= r2  # scale-free fit (each neighbour weighs by direction, as eq 19)
-            for k in range(dim):
-                for m in range(dim):
-                    a[k, m] += w * d1[k] * d0[m]
-                    b[k, m] += w * d0[k] * d0[m]
-        if dim == 2:
-            da = a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]
-            db = b[0, 0] * b[1, 1] - b[0, 1] * b[1, 0]
-        else:
-            da = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
-                  + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
-            db = (b[0, 0] * (b[1, 1] * b[2, 2] - b[1, 2] * b[2, 1]) - b[0, 1] * (b[1, 0] * b[2, 2] - b[1, 2] * b[2, 0])
-                  + b[0, 2] * (b[1, 0] * b[2, 1] - b[1, 1] * b[2, 0]))
-        tr = 0.0
-        for k in range(dim):
-            tr += b[k, k]
-        if db > 1e-6 * tr ** dim:
-            out[i] = da / db
+                tr += b[k, k]
+            if db > 1e-6 * tr ** dim:
+                out[i] = da / db
     return out
 
 
@@ -398,35 +464,32 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
     is near singular (det < 1e-3 of its lattice value, e.g. an isolated particle) L_i = I (eq 19)."""
     n, dim = pos.shape
     out = np.zeros((n, dim))
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
         d = np.empty(dim)
-        g = np.zeros(dim)
-        m = np.zeros((dim, dim))
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
+        g = np.empty(dim)
+        m = np.empty((dim, dim))
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not dst[i]:
                 continue
-            r2 = separation(pos, i, j, period, d)
-            w = weight(np.sqrt(r2), re)
-            if w == 0.0:
-                continue
-            f = (phi[j] - phi[i]) * w / r2
+            g[:] = 0.0
+            m[:, :] = 0.0
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = separation(pos, i, j, period, d)
+                w = weight_r2(r2, re)
+                if w == 0.0:
+                    continue
+                f = (phi[j] - phi[i]) * w / r2
+                for a in range(dim):
+                    g[a] += f * d[a]
+                    for b in range(dim):
+                        m[a, b] += coef * w * d[a] * d[b] / r2
             for a in range(dim):
-                g[a] += f * d[a]
-                for b in range(dim):
-                    m[a, b] += coef * w * d[a] * d[b] / r2
-        for a in range(dim):
-            g[a] *= coef
-        det = np.linalg.det(m)
-        if det > 1e-3:
-            c = np.linalg.solve(m, g)
-            for a in range(dim):
-                out[i, a] = c[a]
-        else:
-            for a in range(dim):
-                out[i, a] = g[a]
+                g[a] *= coef
+            solve_small_spd(m, g, 1e-3, out, i)
     return out
 
 
@@ -467,21 +530,23 @@ def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period, s
     n, dim = pos.shape
     du = np.zeros((n, dim))
     hits = np.zeros(n, np.int64)
-    for i in nb.prange(n):
-        if not moving[i]:
-            continue
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
         e = np.empty(dim)
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not (moving[j] or solid[j]):
+        for i in range(c * n // nc, (c + 1) * n // nc):
+            if not moving[i]:
                 continue
-            r = close_separation(pos, i, j, period, dist, e)
-            if r == 0.0:
-                continue
-            f = strength * (0.5 if moving[j] else 1.0) * (dist - r) / dt / r
-            for a in range(dim):
-                du[i, a] -= f * e[a]
-            hits[i] += 1
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not (moving[j] or solid[j]):
+                    continue
+                r = close_separation(pos, i, j, period, dist, e)
+                if r == 0.0:
+                    continue
+                f = strength * (0.5 if moving[j] else 1.0) * (dist - r) / dt / r
+                for a in range(dim):
+                    du[i, a] -= f * e[a]
+                hits[i] += 1
     for i in nb.prange(n):
         if moving[i]:
             for a in range(dim):

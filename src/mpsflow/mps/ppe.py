@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..neighbors import min_image
-from .operators import weight
+from .operators import weight_r2
 
 
 @nb.njit(cache=True, parallel=True)
@@ -66,7 +66,7 @@ def _fill(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, row_sta
             for a in range(dim):
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
-            w = weight(np.sqrt(r2), re)
+            w = weight_r2(r2, re)
             if w == 0.0:
                 continue
             c = coef * w
