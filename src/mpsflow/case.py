@@ -133,7 +133,12 @@ class Solver(_Section):
     surface_threshold: float = Field(default=0.97, gt=0, lt=1.0)  # beta
     # "number_density": n* < beta n0 (Koshizuka & Oka). "distribution": also require an
     # asymmetric neighbourhood, |sum_j r_ij| > distribution_threshold l0 (Khayyer et al. 2009)
-    surface_detection: Literal["number_density", "distribution"] = "number_density"
+    # "count": also require fewer than count_threshold N0 neighbours within re_number_density
+    # (N0 = 12 on the 2D lattice at 2.1 l0), the particle-number criterion used beside n* by
+    # Tanaka & Masunaga (2010): a neighbour that stands a little off (a fluid row kept 1.2 l0 off a
+    # wall) lowers n* by its weight but not the count, so submerged wall particles stay unknowns
+    surface_detection: Literal["number_density", "distribution", "count"] = "number_density"
+    count_threshold: float = Field(default=0.85, gt=0, le=1.0)
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
     # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"
@@ -161,6 +166,19 @@ class Solver(_Section):
     dynamic_stabilization: float = Field(default=0.99, ge=0, le=1.5)
     dynamic_stabilization_strength: float = Field(default=0.3, gt=0, le=1.0)
     compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
+    # how the compressibility term alpha rho0 P of eq 41's matrix enters: "absorbing" (Ikeda et al.
+    # 2001's form: alpha rho0 P[n+1] alone, which with a velocity-divergence source pulls P towards
+    # 0) or "state": the linear equation of state rho = rho0 (1 + alpha P) put into the discrete
+    # continuity equation, alpha rho0 (P[n+1] - P[n]) = -tau rho0 div V[n+1], i.e. alpha rho0 P[n]
+    # added to the source (the acoustic part then runs at the sound speed c = 1/sqrt(rho0 alpha),
+    # backward-Euler in time)
+    compressibility_form: Literal["absorbing", "state"] = "absorbing"
+    # the wall particles' rows of eq 41: "ppe" (the fluid's source, -tau rho0 div V* etc., at the
+    # wall particle: the wall pressure is whatever stops the nearby particles' normal velocity in
+    # one step) or "neumann": the fixed wall's exact condition dP/dn = rho0 g.n (the fluid's
+    # normal acceleration vanishes there), each wall particle the weighted mean of its neighbours'
+    # pressures carried hydrostatically to it (the idea of Adami, Hu & Adams 2012 for SPH walls)
+    wall_pressure: Literal["ppe", "neumann"] = "ppe"
     collision_distance: float = Field(default=0.5, ge=0, lt=1.0)  # in l0
     restitution: float = Field(default=0.2, ge=0, le=1.0)
     clamp_negative_pressure: bool = True

@@ -68,6 +68,25 @@ def number_density(pos, ptr, idx, re, period):
 
 
 @nb.njit(cache=True, parallel=True)
+def neighbor_count(pos, ptr, idx, re, period):
+    """Number of particles (all kinds) within re of each particle, itself excluded."""
+    n, dim = pos.shape
+    out = np.zeros(n, np.int64)
+    for i in nb.prange(n):
+        c = 0
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            r2 = 0.0
+            for a in range(dim):
+                d = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += d * d
+            if 0.0 < r2 < re * re:
+                c += 1
+        out[i] = c
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
 def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
     """Laplacian model, seed eq 18: <lap phi>_i = (2d / (lambda n0)) sum_j (phi_j - phi_i) w(r_ij).
 

@@ -81,6 +81,37 @@ def _fill(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, row_sta
         anchored[u] = anch
 
 
+@nb.njit(cache=True, parallel=True)
+def neumann_wall_source(pos, ptr, idx, re, unknown, dirichlet, rows, period, coef, rho0_g):
+    """Right side of a wall row that makes it the discrete Neumann condition dP/dn = rho0 g.n:
+    coef sum_j w_ij rho0 g.(r_i - r_j) over the same neighbours as the row of eq 41's matrix
+    (unknowns and free-surface particles), so that the row reads
+    coef sum_j w_ij (P_i - P_j - rho0 g.(r_i - r_j)) = 0: P_i is the weighted mean of its
+    neighbours' pressures, each carried hydrostatically to r_i. Zero for particles not in ``rows``."""
+    n, dim = pos.shape
+    out = np.zeros(n)
+    for i in nb.prange(n):
+        if not rows[i] or unknown[i] < 0:
+            continue
+        s = 0.0
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if unknown[j] < 0 and not dirichlet[j]:
+                continue
+            r2 = 0.0
+            gd = 0.0
+            for a in range(dim):
+                d = min_image(pos[j, a] - pos[i, a], period[a])
+                r2 += d * d
+                gd -= rho0_g[a] * d  # rho0 g.(r_i - r_j)
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            s += coef * w * gd
+        out[i] = s
+    return out
+
+
 def assemble_ppe(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, n_unknown):
     """CSR matrix of eq 41's left side over the unknowns (in the order of ``unknown``).
 

@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import SimulationError
 from ..simulation import ParticleSimulation
 from . import operators as op
-from .ppe import anchor_floating_clusters, assemble_ppe, solve_spd
+from .ppe import anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_spd
 
 
 class MPSSimulation(ParticleSimulation):
@@ -37,6 +37,10 @@ class MPSSimulation(ParticleSimulation):
         self.lap_coef = 2.0 * d / (self.lam * self.n0_l)  # eq 18
         self.grad_coef = d / self.n0_g  # eq 19
         self.beta = s.surface_threshold
+        m = int(np.ceil(s.re_number_density)) + 1  # neighbours of a lattice particle within re_n
+        g = np.arange(-m, m + 1, dtype=float)
+        r = np.sqrt((np.stack(np.meshgrid(*([g] * d), indexing="ij"), -1).reshape(-1, d) ** 2).sum(1))
+        self.count0 = int(((r > 0) & (r < s.re_number_density)).sum())
         self.number_density = op.number_density(self.pos, self.nlist.ptr, self.nlist.idx, self.re_n, self.period)
         self.free_surface = np.zeros(self.n, bool)
         self.pressure_temporal = np.zeros(self.n)
@@ -95,6 +99,11 @@ class MPSSimulation(ParticleSimulation):
                                              coef, s.compressibility * self.rho0, m)
         self.stats["floating_clusters"] += anchor_floating_clusters(
             A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
+        if s.wall_pressure == "neumann":  # wall rows: dP/dn = rho0 g.n instead of the source
+            rhs = rhs.copy()
+            rows = self.wall & unknown_mask
+            rhs[rows] = neumann_wall_source(pos, ptr, idx, self.re_l, unknown, surface, rows, self.period, coef,
+                                            self.rho0 * self.gravity)[rows]
         b = rhs[unknown_mask]
         if not surface.any():  # closed or periodic box: the Neumann problem needs a zero-mean source
             b = b - b.mean()
@@ -123,6 +132,9 @@ class MPSSimulation(ParticleSimulation):
         ``surface_detection = "distribution"`` only where the neighbourhood is one-sided."""
         s = self.case.solver
         surface = (n_star < self.beta * self.n0) & self._carries_pressure
+        if s.surface_detection == "count":
+            cnt = op.neighbor_count(pos, self.nlist.ptr, self.nlist.idx, self.re_n, self.period)
+            surface &= cnt < s.count_threshold * self.count0
         if s.surface_detection == "distribution":
             off = op.neighbor_offset(pos, self.nlist.ptr, self.nlist.idx, self.re_l, self._everyone, surface,
                                      self.period)
@@ -157,6 +169,11 @@ class MPSSimulation(ParticleSimulation):
         v[~self.fluid] = 0.0
         div = op.divergence(pos, v, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
                             self._carries_pressure, self._carries_pressure, self.period)
+        if s.compressibility_form == "state":
+            # alpha rho0 (P[n+1] - P[n]) = -tau rho0 div V[n+1]: P[n]'s part to the right side; the
+            # drift term relaxes the density towards its equation-of-state value rho0 (1 + alpha P[n])
+            eos = s.compressibility * self.rho0 * self.pressure
+            return -dt * self.rho0 * div + s.mixed_relaxation * (err - eos) + eos
         return -dt * self.rho0 * div + s.mixed_relaxation * err
 
     def real_pressure(self, pos, dv, dt, x0):
