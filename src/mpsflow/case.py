@@ -137,7 +137,8 @@ class Solver(_Section):
     # (N0 = 12 on the 2D lattice at 2.1 l0), the particle-number criterion used beside n* by
     # Tanaka & Masunaga (2010): a neighbour that stands a little off (a fluid row kept 1.2 l0 off a
     # wall) lowers n* by its weight but not the count, so submerged wall particles stay unknowns
-    surface_detection: Literal["number_density", "distribution", "count"] = "number_density"
+    # "count_wall": the count criterion on the wall particles only (the fluid by n* alone)
+    surface_detection: Literal["number_density", "distribution", "count", "count_wall"] = "number_density"
     count_threshold: float = Field(default=0.85, gt=0, le=1.0)
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma

@@ -96,7 +96,7 @@ class MPSSimulation(ParticleSimulation):
         ptr, idx = self.nlist.ptr, self.nlist.idx
         coef = dt * dt * self.lap_coef
         A, diag_pos, anchored = assemble_ppe(pos, ptr, idx, self.re_l, unknown, surface, self.period,
-                                             coef, s.compressibility * self.rho0, m)
+                                             coef, self.compressibility() * self.rho0, m)
         self.stats["floating_clusters"] += anchor_floating_clusters(
             A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
         if s.wall_pressure == "neumann":  # wall rows: dP/dn = rho0 g.n instead of the source
@@ -127,14 +127,25 @@ class MPSSimulation(ParticleSimulation):
             p[neg] = 0.0
         return p, surface
 
+    def compressibility(self):
+        """alpha of eq 41's matrix. With compressibility_form = "state" the first step is solved
+        incompressibly (alpha = 0): the fluid starts from P = 0 and would otherwise ring
+        acoustically at c = 1/sqrt(rho0 alpha) from its release; the first solve gives the
+        pressure that holds it (hydrostatic for a fluid at rest), the equation of state follows."""
+        s = self.case.solver
+        if s.compressibility_form == "state" and self.step_count == 0:
+            return 0.0
+        return s.compressibility
+
     def detect_surface(self, pos, n_star):
         """Free-surface particles (Dirichlet P = 0): n* < beta n0 (Koshizuka & Oka), and with
         ``surface_detection = "distribution"`` only where the neighbourhood is one-sided."""
         s = self.case.solver
         surface = (n_star < self.beta * self.n0) & self._carries_pressure
-        if s.surface_detection == "count":
+        if s.surface_detection in ("count", "count_wall"):
             cnt = op.neighbor_count(pos, self.nlist.ptr, self.nlist.idx, self.re_n, self.period)
-            surface &= cnt < s.count_threshold * self.count0
+            few = cnt < s.count_threshold * self.count0
+            surface &= few if s.surface_detection == "count" else (few | self.fluid)
         if s.surface_detection == "distribution":
             off = op.neighbor_offset(pos, self.nlist.ptr, self.nlist.idx, self.re_l, self._everyone, surface,
                                      self.period)
@@ -172,7 +183,7 @@ class MPSSimulation(ParticleSimulation):
         if s.compressibility_form == "state":
             # alpha rho0 (P[n+1] - P[n]) = -tau rho0 div V[n+1]: P[n]'s part to the right side; the
             # drift term relaxes the density towards its equation-of-state value rho0 (1 + alpha P[n])
-            eos = s.compressibility * self.rho0 * self.pressure
+            eos = self.compressibility() * self.rho0 * self.pressure
             return -dt * self.rho0 * div + s.mixed_relaxation * (err - eos) + eos
         return -dt * self.rho0 * div + s.mixed_relaxation * err
 
