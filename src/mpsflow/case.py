@@ -172,7 +172,8 @@ class Solver(_Section):
     # 0) or "state": the linear equation of state rho = rho0 (1 + alpha P) put into the discrete
     # continuity equation, alpha rho0 (P[n+1] - P[n]) = -tau rho0 div V[n+1], i.e. alpha rho0 P[n]
     # added to the source (the acoustic part then runs at the sound speed c = 1/sqrt(rho0 alpha),
-    # backward-Euler in time)
+    # backward-Euler in time; the first step is solved with alpha = 0). Used by source = "mixed"
+    # only. Measured on Lobovsky's P1 it trades spikes for acoustic ringing (docs/pressure-study.md)
     compressibility_form: Literal["absorbing", "state"] = "absorbing"
     # the wall particles' rows of eq 41: "ppe" (the fluid's source, -tau rho0 div V* etc., at the
     # wall particle: the wall pressure is whatever stops the nearby particles' normal velocity in
