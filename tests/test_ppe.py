@@ -12,17 +12,19 @@ from mpsflow.mps import solver as mps_solver
 from mpsflow.runner import make_simulation
 
 COMPILED = ("jacobi", "ssor", "dic", "mic", "ic0")
-ALL = COMPILED + ("amg",)
+ALL = COMPILED + ("amg", "multigrid")
 
 
-def _capture(case, steps, overrides=()):
-    """(A, diag_pos, b, x0) of the pressure solves of the first ``steps`` steps of a case."""
+def _capture(case, steps, overrides=(), with_positions=False):
+    """(A, diag_pos, b, x0) of the pressure solves of the first ``steps`` steps of a case
+    (and the unknowns' positions and l0 ``with_positions``)."""
     c = mpsflow.load_case(case, ["output.animation=false", *overrides])
     got = []
     real = mps_solver.solve_spd
 
-    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
-        got.append((A.copy(), diag_pos.copy(), np.array(b), np.array(x0)))
+    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+        sys_ = (A.copy(), diag_pos.copy(), np.array(b), np.array(x0))
+        got.append(sys_ + (np.array(pos), spacing) if with_positions else sys_)
         return real(A, diag_pos, b, x0, rtol, maxiter, "mic")  # fast; the trajectory agrees to rtol
 
     mps_solver.solve_spd = spy
@@ -66,7 +68,7 @@ def test_triangular_preconditioners_beat_jacobi(systems):
     assert its["ic0"] * 2 < its["jacobi"], its
 
 
-@pytest.mark.parametrize("pc", COMPILED)
+@pytest.mark.parametrize("pc", COMPILED + ("multigrid",))
 def test_identical_run_to_run(systems, pc):
     A, dp, b, x0, _ = systems["dam_break_2d"]
     x1, it1, r1 = ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, pc)
@@ -143,3 +145,99 @@ def test_solver_accepts_new_names():
         A = sp.csr_matrix(np.array([[2.0, -1.0], [-1.0, 2.0]]))
         x, it, res = ppe.solve_spd(A, np.array([0, 3]), np.array([1.0, 0.0]), np.zeros(2), 1e-12, 10, pc)
         assert np.allclose(x, [2 / 3, 1 / 3])
+
+
+# ---------------------------------------------------------------- multigrid (issue 6)
+
+from mpsflow.mps import multigrid as mg  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dam_break_sizes():
+    """dam_break_2d's eq 41 system at step 2, as shipped (~5.5 k unknowns) and at l0 / 2 (~21 k)."""
+    out = {}
+    l0 = mpsflow.load_case("dam_break_2d", ["output.animation=false"]).particles.spacing
+    for f in (1.0, 0.5):
+        c = mpsflow.load_case("dam_break_2d", {"output.animation": False, "particles.spacing": l0 * f})
+        got = []
+        real = mps_solver.solve_spd
+
+        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+            got.append((A.copy(), diag_pos.copy(), np.array(b), np.array(x0), np.array(pos), spacing))
+            return real(A, diag_pos, b, x0, rtol, maxiter, "mic")
+
+        mps_solver.solve_spd = spy
+        try:
+            s = make_simulation(c)
+            for _ in range(2):
+                s.step(s.stable_dt())
+        finally:
+            mps_solver.solve_spd = real
+        out[f] = got[-1]
+    return out
+
+
+@pytest.mark.parametrize("warm", [False, True])
+def test_multigrid_with_positions_matches_mic_and_direct(dam_break_sizes, warm):
+    """Cell aggregation (positions given): eq 41 solved to 1e-8, the same solution as mic and
+    the direct solve, in far fewer iterations."""
+    A, dp, b, x0, pos, l0 = dam_break_sizes[1.0]
+    guess = x0 if warm else np.zeros_like(b)
+    xd = spla.spsolve(A.tocsc(), b)
+    x, it, res = ppe.solve_spd(A, dp, b, guess, 1e-8, 5000, "multigrid", pos=pos, spacing=l0)
+    xm, it_mic, _ = ppe.solve_spd(A, dp, b, guess, 1e-8, 5000, "mic")
+    true = np.linalg.norm(b - A @ x) / np.linalg.norm(b)
+    assert true <= 1e-8 * (1 + 1e-6) and res == pytest.approx(true, rel=1e-6)
+    assert np.linalg.norm(x - xd) / np.linalg.norm(xd) < 1e-6
+    assert np.linalg.norm(x - xm) / np.linalg.norm(xd) < 1e-6
+    assert 0 < it <= 20 and 2 * it < it_mic, (it, it_mic)
+
+
+def test_multigrid_iterations_do_not_grow(dam_break_sizes):
+    """N x 4 (l0 / 2): multigrid iterations grow by at most 30%; mic's by more than 50%."""
+    its, its_mic = [], []
+    for f in (1.0, 0.5):
+        A, dp, b, x0, pos, l0 = dam_break_sizes[f]
+        x, it, res = ppe.solve_spd(A, dp, b, np.zeros_like(b), 1e-8, 5000, "multigrid", pos=pos, spacing=l0)
+        assert res <= 1e-8
+        its.append(it)
+        its_mic.append(ppe.solve_spd(A, dp, b, np.zeros_like(b), 1e-8, 5000, "mic")[1])
+    assert dam_break_sizes[0.5][0].shape[0] > 3.5 * dam_break_sizes[1.0][0].shape[0]
+    assert its[1] <= 1.3 * its[0], its
+    assert its_mic[1] > 1.5 * its_mic[0], its_mic
+
+
+def _small_system():
+    """eq 41 on a 30 x 20 lattice block with its top row free surface (~570 unknowns)."""
+    l0, re = 0.01, 3.1 * 0.01
+    pos = _lattice(30, 20, l0) + np.random.default_rng(1).uniform(-0.1, 0.1, (600, 2)) * l0
+    surface = np.isclose(_lattice(30, 20, l0)[:, 1], 19 * l0)
+    n = len(pos)
+    unknown = np.full(n, -1, np.int64)
+    m = int((~surface).sum())
+    unknown[~surface] = np.arange(m)
+    d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
+    nbr = (d2 < re * re) & ~np.eye(n, dtype=bool)
+    ptr = np.concatenate([[0], np.cumsum(nbr.sum(1))]).astype(np.int64)
+    idx = np.nonzero(nbr)[1].astype(np.int64)
+    A, dp, _ = ppe.assemble_ppe(pos, ptr, idx, re, unknown, surface, np.zeros(2), 1e-3, 1e-6, m)
+    return A, dp, pos[~surface], l0
+
+
+@pytest.mark.parametrize("with_positions", [True, False])
+def test_multigrid_hierarchy_is_galerkin_and_preconditioner_spd(with_positions):
+    A, dp, pos, l0 = _small_system()
+    H = mg.Hierarchy(A, pos, l0, coarse_size=40) if with_positions else mg.Hierarchy(A, coarse_size=40)
+    assert H.levels >= 3
+    for l in range(H.levels - 1):  # A_{l+1} = P^T A_l P, exactly the sums
+        P = H.prolongation(l)
+        assert abs(H.matrix(l + 1) - (P.T @ H.matrix(l) @ P)).max() <= 1e-12 * abs(H.matrix(l)).max()
+    assert abs(H.matrix(0) - A).max() == 0.0
+    m = A.shape[0]
+    Minv = np.column_stack([H.apply(e) for e in np.eye(m)])
+    assert abs(Minv - Minv.T).max() <= 1e-10 * abs(Minv).max()
+    ev = np.linalg.eigvalsh(0.5 * (Minv + Minv.T))
+    assert ev.min() > 0
+    # the preconditioned spectrum is well clustered: M^-1 A's condition number is small
+    ev_pa = np.sort(np.linalg.eigvals(Minv @ A.toarray()).real)
+    assert ev_pa[0] > 0 and ev_pa[-1] / ev_pa[0] < 10

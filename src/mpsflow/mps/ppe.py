@@ -614,14 +614,14 @@ def rcm_order(A):
 
 # ---------------------------------------------------------------- entry point
 
-PRECONDITIONERS = ("jacobi", "ssor", "dic", "mic", "ic0", "amg")
+PRECONDITIONERS = ("jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid")
 SSOR_OMEGA = 1.5
 MIC_TAU = 0.97
 MIC_SIGMA = 0.25
 REORDER = True
 
 
-def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
+def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
     """Solve the SPD system A x = b to relative residual ``rtol``; returns (x, iterations, residual).
 
     ``x0`` is the initial guess; the residual returned is the true ||b - A x|| / ||b||
@@ -633,8 +633,13 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
       (modified DIC, relaxation MIC_TAU): M = (E + L) E^-1 (E + L^T), applied with the
       Eisenstat trick, i.e. one pass over A per iteration;
     - "ic0": incomplete Cholesky without fill (a product and two sweeps per iteration);
-    - "amg": pyamg smoothed aggregation, set up on every call.
+    - "amg": pyamg smoothed aggregation, set up on every call;
+    - "multigrid": aggregation multigrid (:mod:`.multigrid`), set up on every call in
+      compiled O(N) passes: with ``pos`` (the unknowns' positions, m x dim) and ``spacing``
+      (l0) the unknowns are aggregated by cells 2 l0 wide, without them by a greedy graph
+      aggregation; one cycle per CG iteration. Its iterations do not grow with N.
 
+    ``pos`` and ``spacing`` are used by "multigrid" only.
     The triangular ones work in reverse Cuthill-McKee order (``REORDER``). All but "amg"
     are serial compiled loops: the same answer on every run and any thread count.
     """
@@ -665,6 +670,12 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi"):
         it, res = pcg_ic(ip, ix, dv, *f, bp, xp, rtol, maxiter)
         if perm is not None:
             x[perm] = xp
+        return x, int(it), float(res)
+    if preconditioner == "multigrid":
+        from .multigrid import Hierarchy
+
+        H = Hierarchy(A, pos, spacing)
+        it, res = H.pcg(A, b, x, rtol, maxiter)
         return x, int(it), float(res)
     if preconditioner == "amg":
         import pyamg

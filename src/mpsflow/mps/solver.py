@@ -100,7 +100,8 @@ class MPSSimulation(ParticleSimulation):
             b = b - b.mean()
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
-        x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner)
+        x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner,
+                               pos=pos[unknown_mask], spacing=self.l0)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(

@@ -1,0 +1,488 @@
+"""Aggregation multigrid preconditioner for the pressure Poisson equation (seed eq 41).
+
+The matrix of eq 41 (times -tau^2), A = tau^2 (2d/(lambda n0)) [sum_j w_ij (P_i - P_j)] + alpha rho0 P_i,
+changes every step, so the hierarchy is rebuilt on every solve; every part of the set-up is one
+O(N) compiled pass:
+
+* aggregation by cells: the unknowns (which carry positions) are grouped by a grid of square
+  cells ``cell`` l0 wide (level 1), then cells of 2^dim cells (level 2, ...), so no graph
+  algorithm is needed; without positions a greedy graph aggregation is used instead;
+* piecewise-constant prolongation P (P_iI = 1 where unknown i lies in aggregate I), Galerkin
+  coarse matrices A_c = P^T A P, i.e. (A_c)_IJ = sum_{i in I, j in J} A_ij;
+* down to at most ``coarse_size`` unknowns, solved by a dense Cholesky factor.
+
+The preconditioner is one symmetric cycle per CG iteration (forward Gauss-Seidel before,
+backward after, the coarse correction scaled by ``omega`` = 1.5, the over-correction that plain
+aggregation needs): a V-cycle on the finest level and a W-cycle (``gamma`` = 2 coarse
+corrections) below it, which keeps the iteration count flat in N at ~1.2 times the V-cycle's
+cost. It is symmetric and positive definite, so CG stays valid. Everything is serial (on the
+shared 2-core machine the ``prange`` kernels lost against serial ones, docs/performance.md).
+"""
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+CELL = 2.0  # level-1 cell width in l0
+COARSE_SIZE = 200
+OMEGA = 1.5  # over-correction factor of the coarse-grid correction
+GAMMA = 2  # coarse corrections per level below the finest (2: W-cycle there)
+MAX_LEVELS = 30
+
+
+@nb.njit(cache=True)
+def _aggregate_coords(coords, ratio):
+    """Aggregates of points with integer cell coordinates ``coords`` (n x dim): the points whose
+    ``coords // ratio`` agree. Returns (agg, coarse coords), aggregates numbered in order of
+    first appearance."""
+    n, dim = coords.shape
+    lo = np.empty(dim, np.int64)
+    hi = np.empty(dim, np.int64)
+    for a in range(dim):
+        lo[a] = coords[0, a] // ratio
+        hi[a] = lo[a]
+    for i in range(n):
+        for a in range(dim):
+            c = coords[i, a] // ratio
+            lo[a] = min(lo[a], c)
+            hi[a] = max(hi[a], c)
+    span = 1
+    for a in range(dim):
+        span *= hi[a] - lo[a] + 1
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        k = 0
+        for a in range(dim):
+            k = k * (hi[a] - lo[a] + 1) + coords[i, a] // ratio - lo[a]
+        key[i] = k
+    agg = np.empty(n, np.int64)
+    nc = 0
+    if span <= 8 * n + 1024:
+        slot = np.full(span, -1, np.int64)
+        for i in range(n):
+            k = key[i]
+            if slot[k] < 0:
+                slot[k] = nc
+                nc += 1
+            agg[i] = slot[k]
+    else:  # sparse occupancy: sort the keys
+        order = np.argsort(key, kind="mergesort")
+        first = np.empty(n, np.int64)
+        prev = -1
+        for q in range(n):
+            i = order[q]
+            if q == 0 or key[i] != prev:
+                first[i] = 1
+                prev = key[i]
+            else:
+                first[i] = 0
+        # number in order of first appearance (as the dense branch): label by sorted run, then renumber
+        run = np.empty(n, np.int64)
+        r = -1
+        for q in range(n):
+            i = order[q]
+            r += first[i]
+            run[i] = r
+        relabel = np.full(r + 1, -1, np.int64)
+        for i in range(n):
+            if relabel[run[i]] < 0:
+                relabel[run[i]] = nc
+                nc += 1
+            agg[i] = relabel[run[i]]
+    cc = np.empty((nc, dim), np.int64)
+    for i in range(n):
+        for a in range(dim):
+            cc[agg[i], a] = coords[i, a] // ratio
+    return agg, cc
+
+
+@nb.njit(cache=True)
+def _greedy_aggregate(indptr, indices, data, theta):
+    """Graph aggregation without positions (standard aggregation): j is a strong neighbour of i
+    when -A_ij >= theta max_k(-A_ik). Pass 1: a node whose strong neighbours are all free seeds an
+    aggregate with them; pass 2: the rest join the aggregate of their strongest aggregated
+    neighbour (or seed their own). Returns (agg, count)."""
+    m = indptr.shape[0] - 1
+    agg = np.full(m, -1, np.int64)
+    thr = np.empty(m)
+    for i in range(m):
+        mx = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            if indices[k] != i:
+                mx = max(mx, -data[k])
+        thr[i] = theta * mx
+    nc = 0
+    for i in range(m):
+        if agg[i] >= 0:
+            continue
+        free = True
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j != i and -data[k] >= thr[i] and agg[j] >= 0:
+                free = False
+                break
+        if not free:
+            continue
+        agg[i] = nc
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j != i and -data[k] >= thr[i]:
+                agg[j] = nc
+        nc += 1
+    for i in range(m):
+        if agg[i] >= 0:
+            continue
+        best = -1
+        bw = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            if j != i and agg[j] >= 0 and -data[k] > bw:
+                bw = -data[k]
+                best = agg[j]
+        if best < 0:
+            best = nc
+            nc += 1
+        agg[i] = best
+    return agg, nc
+
+
+@nb.njit(cache=True)
+def _galerkin(indptr, indices, data, agg, nc):
+    """A_c = P^T A P for the piecewise-constant P of ``agg``: (A_c)_IJ = sum_{i in I, j in J} A_ij.
+    Returns the coarse CSR (indptr, indices (int32), data)."""
+    m = indptr.shape[0] - 1
+    # members of each aggregate (counting sort, stable)
+    start = np.zeros(nc + 1, np.int64)
+    for i in range(m):
+        start[agg[i] + 1] += 1
+    for c in range(nc):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    members = np.empty(m, np.int64)
+    for i in range(m):
+        members[fill[agg[i]]] = i
+        fill[agg[i]] += 1
+    cap = indptr[m]
+    cptr = np.empty(nc + 1, np.int64)
+    cidx = np.empty(cap, np.int32)
+    cval = np.empty(cap)
+    mark = np.full(nc, -1, np.int64)
+    k = 0
+    for c in range(nc):
+        cptr[c] = k
+        row0 = k
+        for q in range(start[c], start[c + 1]):
+            i = members[q]
+            for p in range(indptr[i], indptr[i + 1]):
+                J = agg[indices[p]]
+                s = mark[J]
+                if s >= row0:
+                    cval[s] += data[p]
+                else:
+                    mark[J] = k
+                    cidx[k] = J
+                    cval[k] = data[p]
+                    k += 1
+    cptr[nc] = k
+    return cptr, cidx[:k].copy(), cval[:k].copy()
+
+
+@nb.njit(cache=True)
+def _cell_coords(pos, h):
+    """Integer coordinates of the cells (width h, from the lower corner of the points' box)."""
+    n, dim = pos.shape
+    lo = np.empty(dim)
+    for a in range(dim):
+        lo[a] = np.inf
+    for i in range(n):
+        for a in range(dim):
+            lo[a] = min(lo[a], pos[i, a])
+    c = np.empty((n, dim), np.int64)
+    inv = 1.0 / h
+    for i in range(n):
+        for a in range(dim):
+            c[i, a] = int(np.floor((pos[i, a] - lo[a]) * inv))
+    return c
+
+
+@nb.njit(cache=True)
+def _dense_cholesky(indptr, indices, data):
+    """Lower factor L of the (small) CSR matrix A = L L^T, dense, compiled (no threaded BLAS:
+    on a shared machine its threads cost more than this whole factorisation)."""
+    m = indptr.shape[0] - 1
+    a = np.zeros((m, m))
+    for i in range(m):
+        for k in range(indptr[i], indptr[i + 1]):
+            a[i, indices[k]] += data[k]
+    for j in range(m):
+        s = a[j, j]
+        for k in range(j):
+            s -= a[j, k] * a[j, k]
+        d = np.sqrt(s)
+        a[j, j] = d
+        for i in range(j + 1, m):
+            s = a[i, j]
+            for k in range(j):
+                s -= a[i, k] * a[j, k]
+            a[i, j] = s / d
+    for i in range(m):
+        for j in range(i + 1, m):
+            a[i, j] = 0.0
+    return a
+
+
+class Hierarchy:
+    """The levels of the aggregation multigrid, concatenated for the compiled V-cycle.
+
+    Level l's rows are ``ro[l]:ro[l+1]`` of the row arrays and its entries ``no[l]:no[l+1]``
+    of the entry arrays (column indices local to the level); ``agg[ro[l] + i]`` is row i's
+    aggregate on level l+1. The last level is solved by the dense Cholesky factor ``chol``.
+    """
+
+    def __init__(self, A, pos=None, spacing=None, cell=CELL, coarse_size=COARSE_SIZE, theta=0.25):
+        ptrs, idxs, vals, aggs = [], [], [], []
+        ptr, idx, val = A.indptr, A.indices, A.data
+        coords = None
+        if pos is not None:
+            coords = _cell_coords(np.ascontiguousarray(pos, dtype=np.float64), cell * (spacing or 1.0))
+        ratio = 1
+        while True:
+            ptrs.append(ptr)
+            idxs.append(idx)
+            vals.append(val)
+            m = ptr.shape[0] - 1
+            if m <= coarse_size or len(ptrs) >= MAX_LEVELS:
+                break
+            if coords is not None:
+                agg, coords = _aggregate_coords(coords, ratio)
+                nc = coords.shape[0]
+                ratio = 2
+            else:
+                agg, nc = _greedy_aggregate(ptr, idx, val, theta)
+            if nc >= m:  # no coarsening possible (e.g. one unknown per cell): stop here
+                break
+            aggs.append(agg)
+            ptr, idx, val = _galerkin(ptr, idx, val, agg, nc)
+        self.levels = len(ptrs)
+        self.sizes = [p.shape[0] - 1 for p in ptrs]
+        self.nnz = [int(p[-1]) for p in ptrs]
+        self.ro = np.zeros(self.levels + 1, np.int64)
+        self.ro[1:] = np.cumsum(self.sizes)
+        self.no = np.zeros(self.levels + 1, np.int64)
+        self.no[1:] = np.cumsum(self.nnz)
+        # all levels in one set of arrays; row i of level l spans ptr[ro[l] + i] : ptr[ro[l] + i + 1]
+        nr, ne = int(self.ro[-1]), int(self.no[-1])
+        self.ptr = np.empty(nr + 1, np.int64)
+        self.mid = np.empty(nr, np.int64)
+        self.dinv = np.empty(nr)
+        self.idx = np.empty(ne, np.int32)
+        self.val = np.empty(ne)
+        for l in range(self.levels):
+            r0, r1, e0, e1 = self.ro[l], self.ro[l + 1], self.no[l], self.no[l + 1]
+            _split_rows(ptrs[l], idxs[l], vals[l], e0, self.ptr[r0:r1 + 1], self.idx[e0:e1], self.val[e0:e1],
+                        self.mid[r0:r1], self.dinv[r0:r1])
+        self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int64)
+        self.chol = _dense_cholesky(ptrs[-1], idxs[-1], vals[-1])
+
+    def pcg(self, A, b, x, rtol, maxiter, omega=None, gamma=None):
+        """CG on A x = b preconditioned by this hierarchy, x updated in place; (iterations, residual)."""
+        return pcg_mg(A.indptr, A.indices, A.data, self.ro, self.ptr, self.mid, self.idx, self.val, self.dinv,
+                      self.agg, self.chol, OMEGA if omega is None else omega, GAMMA if gamma is None else gamma,
+                      b, x, rtol, maxiter)
+
+    def apply(self, r, omega=None, gamma=None):
+        """z = M^-1 r, one cycle (for tests and inspection)."""
+        tot = int(self.ro[-1])
+        b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(tot)
+        m = self.sizes[0]
+        b[:m] = r
+        _cycle(0, self.ro, self.ptr, self.mid, self.idx, self.val, self.dinv, self.agg, self.chol,
+               OMEGA if omega is None else omega, GAMMA if gamma is None else gamma, b, x, t)
+        return x[:m].copy()
+
+    def prolongation(self, l):
+        """P from level l + 1 to level l (scipy CSR, for tests)."""
+        import scipy.sparse as sp
+
+        n, nc = self.sizes[l], self.sizes[l + 1]
+        agg = self.agg[self.ro[l]:self.ro[l + 1]]
+        return sp.csr_matrix((np.ones(n), (np.arange(n), agg)), shape=(n, nc))
+
+    def matrix(self, l):
+        """Level l's matrix (scipy CSR, for tests)."""
+        import scipy.sparse as sp
+
+        r0, r1 = self.ro[l], self.ro[l + 1]
+        ptr = self.ptr[r0:r1 + 1] - self.ptr[r0]
+        e0, e1 = self.ptr[r0], self.ptr[r1]
+        n = r1 - r0
+        return sp.csr_matrix((self.val[e0:e1], self.idx[e0:e1], ptr), shape=(n, n))
+
+    def operator_complexity(self):
+        return sum(self.nnz) / self.nnz[0]
+
+
+@nb.njit(cache=True)
+def _split_rows(indptr, indices, data, e0, ptr, idx, val, mid, dinv):
+    """Copy one level's CSR rows into the hierarchy's arrays (entry offset ``e0``), each row
+    reordered as [j < i ..., diagonal, j > i ...] (a stable partition, branch-free); ``mid``
+    gets the diagonal's position, ``dinv`` its inverse."""
+    m = indptr.shape[0] - 1
+    for i in range(m):
+        a0 = indptr[i]
+        nlo = 0
+        for k in range(a0, indptr[i + 1]):
+            nlo += indices[k] < i
+        lo = a0
+        dg = a0 + nlo
+        up = dg + 1
+        for k in range(a0, indptr[i + 1]):
+            j = indices[k]
+            is_lo = j < i
+            is_up = j > i
+            w = lo if is_lo else (up if is_up else dg)
+            idx[w] = j
+            val[w] = data[k]
+            lo += is_lo
+            up += is_up
+        ptr[i] = a0 + e0
+        mid[i] = dg + e0
+        dinv[i] = 1.0 / val[dg]
+    ptr[m] = indptr[m] + e0
+
+
+@nb.njit(cache=True)
+def _cycle(l, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
+    """x_l ~ A_l^-1 b_l on level l (from x_l = 0): a forward Gauss-Seidel sweep, ``gamma``
+    coarse corrections x_l += omega P x_{l+1} (one on the finest level and above the
+    coarsest, which is solved exactly), a backward sweep: a symmetric operator in b_l.
+
+    Rows are split at the diagonal (``mid``): the first sweep from zero needs only the lower
+    part, and the residual after it only the upper part, -U x_l."""
+    L = ro.shape[0] - 1
+    r0 = ro[l]
+    n = ro[l + 1] - r0
+    if l == L - 1:  # L L^T x = b
+        for i in range(n):
+            s = b[r0 + i]
+            for j in range(i):
+                s -= chol[i, j] * t[r0 + j]
+            t[r0 + i] = s / chol[i, i]
+        for i in range(n - 1, -1, -1):
+            s = t[r0 + i]
+            for j in range(i + 1, n):
+                s -= chol[j, i] * x[r0 + j]
+            x[r0 + i] = s / chol[i, i]
+        return
+    c0 = ro[l + 1]
+    nc = ro[l + 2] - c0
+    for i in range(n):  # forward sweep from x = 0: lower part only
+        g = r0 + i
+        s = b[g]
+        for k in range(ptr[g], mid[g]):
+            s -= val[k] * x[r0 + idx[k]]
+        x[g] = s * dinv[g]
+    for I in range(nc):  # restriction of the residual -U x
+        b[c0 + I] = 0.0
+    for i in range(n):
+        g = r0 + i
+        s = 0.0
+        for k in range(mid[g] + 1, ptr[g + 1]):
+            s -= val[k] * x[r0 + idx[k]]
+        b[c0 + agg[g]] += s
+    visits = 1 if (l == 0 or l + 2 == L) else gamma
+    for v in range(visits):
+        if v > 0:  # the next visit corrects the new residual b_l - A_l x_l
+            for I in range(nc):
+                b[c0 + I] = 0.0
+            for i in range(n):
+                g = r0 + i
+                s = b[g]
+                for k in range(ptr[g], ptr[g + 1]):
+                    s -= val[k] * x[r0 + idx[k]]
+                b[c0 + agg[g]] += s
+        _cycle(l + 1, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t)
+        for i in range(n):
+            x[r0 + i] += omega * x[c0 + agg[r0 + i]]
+    for i in range(n - 1, -1, -1):  # backward sweep
+        g = r0 + i
+        s = b[g]
+        for k in range(ptr[g], ptr[g + 1]):
+            s -= val[k] * x[r0 + idx[k]]
+        x[g] += s * dinv[g]
+
+
+@nb.njit(cache=True)
+def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, rtol, maxiter):
+    """CG preconditioned by one multigrid cycle (:func:`_cycle`) per iteration, for eq 41's
+    matrix A (CSR, any row order), from the initial guess ``x`` (updated in place).
+
+    Stops when the recursive residual reaches rtol ||b||, then checks the true residual
+    ||b - A x|| (and goes on from x should rounding have left it above). Serial, fixed
+    summation order. Returns (iterations, true relative residual)."""
+    m = b.shape[0]
+    bb = 0.0
+    for i in range(m):
+        bb += b[i] * b[i]
+    bnorm = np.sqrt(bb)
+    if bnorm == 0.0:
+        x[:] = 0.0
+        return 0, 0.0
+    tot = ro[ro.shape[0] - 1]
+    wb = np.empty(tot)
+    wx = np.empty(tot)
+    wt = np.empty(tot)
+    r = wb[:m]  # the finest level's right side is CG's residual
+    p = np.empty(m)
+    q = np.empty(m)
+    it = 0
+    while True:
+        rr = 0.0
+        for i in range(m):
+            s = b[i]
+            for k in range(indptr[i], indptr[i + 1]):
+                s -= data[k] * x[indices[k]]
+            r[i] = s
+            rr += s * s
+        res = np.sqrt(rr) / bnorm
+        if res <= rtol or it >= maxiter:
+            return it, res
+        _cycle(0, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
+        rz = 0.0
+        for i in range(m):
+            p[i] = wx[i]
+            rz += r[i] * wx[i]
+        while it < maxiter:
+            pq = 0.0
+            for i in range(m):
+                s = 0.0
+                for k in range(indptr[i], indptr[i + 1]):
+                    s += data[k] * p[indices[k]]
+                q[i] = s
+                pq += p[i] * s
+            alpha = rz / pq
+            rr = 0.0
+            for i in range(m):
+                x[i] += alpha * p[i]
+                ri = r[i] - alpha * q[i]
+                r[i] = ri
+                rr += ri * ri
+            it += 1
+            if np.sqrt(rr) <= rtol * bnorm:
+                break
+            _cycle(0, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
+            rz_new = 0.0
+            for i in range(m):
+                rz_new += r[i] * wx[i]
+            beta = rz_new / rz
+            rz = rz_new
+            for i in range(m):
+                p[i] = wx[i] + beta * p[i]
+
+
+def solve(A, b, x0, rtol, maxiter, pos=None, spacing=None, omega=None, gamma=None, **kw):
+    """Multigrid-preconditioned CG for eq 41's matrix; returns (x, iterations, residual, hierarchy)."""
+    H = Hierarchy(A, pos, spacing, **kw)
+    x = np.array(x0, dtype=np.float64, copy=True)
+    it, res = H.pcg(A, np.ascontiguousarray(b, dtype=np.float64), x, rtol, maxiter, omega, gamma)
+    return x, int(it), float(res), H
