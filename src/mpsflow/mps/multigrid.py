@@ -296,7 +296,7 @@ class Hierarchy:
         b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(tot)
         m = self.sizes[0]
         b[:m] = r
-        _cycle(0, self.ro, self.ptr, self.mid, self.idx, self.val, self.dinv, self.agg, self.chol,
+        _cycle(self.ro, self.ptr, self.mid, self.idx, self.val, self.dinv, self.agg, self.chol,
                OMEGA if omega is None else omega, GAMMA if gamma is None else gamma, b, x, t)
         return x[:m].copy()
 
@@ -352,47 +352,73 @@ def _split_rows(indptr, indices, data, e0, ptr, idx, val, mid, dinv):
 
 
 @nb.njit(cache=True)
-def _cycle(l, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
-    """x_l ~ A_l^-1 b_l on level l (from x_l = 0): a forward Gauss-Seidel sweep, ``gamma``
-    coarse corrections x_l += omega P x_{l+1} (one on the finest level and above the
-    coarsest, which is solved exactly), a backward sweep: a symmetric operator in b_l.
+def _coarse_solve(chol, r0, n, b, x, t):
+    """x = A^-1 b on the coarsest level: L L^T x = b by two triangular solves."""
+    for i in range(n):
+        s = b[r0 + i]
+        for j in range(i):
+            s -= chol[i, j] * t[r0 + j]
+        t[r0 + i] = s / chol[i, i]
+    for i in range(n - 1, -1, -1):
+        s = t[r0 + i]
+        for j in range(i + 1, n):
+            s -= chol[j, i] * x[r0 + j]
+        x[r0 + i] = s / chol[i, i]
+
+
+@nb.njit(cache=True)
+def _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
+    """x_0 = M^-1 b_0, one cycle. On each level l (from x_l = 0): a forward Gauss-Seidel sweep,
+    coarse corrections x_l += omega P x_{l+1} (one on the finest level and above the coarsest,
+    which is solved exactly; ``gamma`` elsewhere, each on the new residual), a backward sweep:
+    a symmetric positive definite operator.
 
     Rows are split at the diagonal (``mid``): the first sweep from zero needs only the lower
-    part, and the residual after it only the upper part, -U x_l."""
+    part, and the residual after it only the upper part, -U x_l. The recursion runs as a loop
+    over levels (numba's cache does not reload recursive functions reliably: it crashed)."""
     L = ro.shape[0] - 1
-    r0 = ro[l]
-    n = ro[l + 1] - r0
-    if l == L - 1:  # L L^T x = b
-        for i in range(n):
-            s = b[r0 + i]
-            for j in range(i):
-                s -= chol[i, j] * t[r0 + j]
-            t[r0 + i] = s / chol[i, i]
-        for i in range(n - 1, -1, -1):
-            s = t[r0 + i]
-            for j in range(i + 1, n):
-                s -= chol[j, i] * x[r0 + j]
-            x[r0 + i] = s / chol[i, i]
+    if L == 1:
+        _coarse_solve(chol, 0, ro[1], b, x, t)
         return
-    c0 = ro[l + 1]
-    nc = ro[l + 2] - c0
-    for i in range(n):  # forward sweep from x = 0: lower part only
-        g = r0 + i
-        s = b[g]
-        for k in range(ptr[g], mid[g]):
-            s -= val[k] * x[r0 + idx[k]]
-        x[g] = s * dinv[g]
-    for I in range(nc):  # restriction of the residual -U x
-        b[c0 + I] = 0.0
-    for i in range(n):
-        g = r0 + i
-        s = 0.0
-        for k in range(mid[g] + 1, ptr[g + 1]):
-            s -= val[k] * x[r0 + idx[k]]
-        b[c0 + agg[g]] += s
-    visits = 1 if (l == 0 or l + 2 == L) else gamma
-    for v in range(visits):
-        if v > 0:  # the next visit corrects the new residual b_l - A_l x_l
+    count = np.zeros(L, np.int64)
+    l = 0
+    down = True
+    while True:
+        r0 = ro[l]
+        n = ro[l + 1] - r0
+        if down:
+            if l == L - 1:
+                _coarse_solve(chol, r0, n, b, x, t)
+                down = False
+                l -= 1
+                continue
+            c0 = ro[l + 1]
+            nc = ro[l + 2] - c0
+            for i in range(n):  # forward sweep from x = 0: lower part only
+                g = r0 + i
+                s = b[g]
+                for k in range(ptr[g], mid[g]):
+                    s -= val[k] * x[r0 + idx[k]]
+                x[g] = s * dinv[g]
+            for I in range(nc):  # restriction of the residual -U x
+                b[c0 + I] = 0.0
+            for i in range(n):
+                g = r0 + i
+                s = 0.0
+                for k in range(mid[g] + 1, ptr[g + 1]):
+                    s -= val[k] * x[r0 + idx[k]]
+                b[c0 + agg[g]] += s
+            count[l] = 0
+            l += 1
+            continue
+        # back on level l from level l + 1
+        c0 = ro[l + 1]
+        nc = ro[l + 2] - c0
+        for i in range(n):
+            x[r0 + i] += omega * x[c0 + agg[r0 + i]]
+        count[l] += 1
+        visits = 1 if (l == 0 or l + 2 == L) else gamma
+        if count[l] < visits:  # the next visit corrects the new residual b_l - A_l x_l
             for I in range(nc):
                 b[c0 + I] = 0.0
             for i in range(n):
@@ -401,15 +427,18 @@ def _cycle(l, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
                 for k in range(ptr[g], ptr[g + 1]):
                     s -= val[k] * x[r0 + idx[k]]
                 b[c0 + agg[g]] += s
-        _cycle(l + 1, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t)
-        for i in range(n):
-            x[r0 + i] += omega * x[c0 + agg[r0 + i]]
-    for i in range(n - 1, -1, -1):  # backward sweep
-        g = r0 + i
-        s = b[g]
-        for k in range(ptr[g], ptr[g + 1]):
-            s -= val[k] * x[r0 + idx[k]]
-        x[g] += s * dinv[g]
+            l += 1
+            down = True
+            continue
+        for i in range(n - 1, -1, -1):  # backward sweep
+            g = r0 + i
+            s = b[g]
+            for k in range(ptr[g], ptr[g + 1]):
+                s -= val[k] * x[r0 + idx[k]]
+            x[g] += s * dinv[g]
+        if l == 0:
+            return
+        l -= 1
 
 
 @nb.njit(cache=True)
@@ -447,7 +476,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega
         res = np.sqrt(rr) / bnorm
         if res <= rtol or it >= maxiter:
             return it, res
-        _cycle(0, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
+        _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
         rz = 0.0
         for i in range(m):
             p[i] = wx[i]
@@ -470,7 +499,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega
             it += 1
             if np.sqrt(rr) <= rtol * bnorm:
                 break
-            _cycle(0, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
+            _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
             rz_new = 0.0
             for i in range(m):
                 rz_new += r[i] * wx[i]
