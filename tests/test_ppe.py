@@ -241,3 +241,27 @@ def test_multigrid_hierarchy_is_galerkin_and_preconditioner_spd(with_positions):
     # the preconditioned spectrum is well clustered: M^-1 A's condition number is small
     ev_pa = np.sort(np.linalg.eigvals(Minv @ A.toarray()).real)
     assert ev_pa[0] > 0 and ev_pa[-1] / ev_pa[0] < 10
+
+
+def test_simulation_runs_with_multigrid():
+    """solver.preconditioner = "multigrid" through the step (positions passed by solve_poisson):
+    the same pressures as mic to the solver tolerance's order."""
+    out = {}
+    for pc in ("mic", "multigrid"):
+        c = mpsflow.load_case("dam_break_2d", {"output.animation": False, "solver.preconditioner": pc})
+        s = make_simulation(c)
+        for _ in range(3):
+            s.step(5e-4)
+        out[pc] = (s.pressure.copy(), s.stats["ppe_iterations"])
+    p_mic, p_mg = out["mic"][0], out["multigrid"][0]
+    assert np.abs(p_mg - p_mic).max() <= 1e-6 * np.abs(p_mic).max()
+    assert max(out["multigrid"][1]) < min(out["mic"][1])
+
+
+def test_auto_picks_by_size(dam_break_sizes, monkeypatch):
+    A, dp, b, x0, pos, l0 = dam_break_sizes[1.0]
+    it_mic = ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "mic")[1]
+    it_mg = ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "multigrid", pos=pos, spacing=l0)[1]
+    assert ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "auto", pos=pos, spacing=l0)[1] == it_mic
+    monkeypatch.setattr(ppe, "AUTO_MULTIGRID_FROM", 1000)
+    assert ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "auto", pos=pos, spacing=l0)[1] == it_mg

@@ -614,11 +614,14 @@ def rcm_order(A):
 
 # ---------------------------------------------------------------- entry point
 
-PRECONDITIONERS = ("jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid")
+PRECONDITIONERS = ("jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid", "auto")
 SSOR_OMEGA = 1.5
 MIC_TAU = 0.97
 MIC_SIGMA = 0.25
 REORDER = True
+# "auto": multigrid from this many unknowns on, mic below (the measured cross-over of the two on
+# dam_break_2d systems lies between 5.5 k and 11 k unknowns; docs/performance.md)
+AUTO_MULTIGRID_FROM = 12_000
 
 
 def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
@@ -637,7 +640,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     - "multigrid": aggregation multigrid (:mod:`.multigrid`), set up on every call in
       compiled O(N) passes: with ``pos`` (the unknowns' positions, m x dim) and ``spacing``
       (l0) the unknowns are aggregated by cells 2 l0 wide, without them by a greedy graph
-      aggregation; one cycle per CG iteration. Its iterations do not grow with N.
+      aggregation; one cycle per CG iteration. Its iterations do not grow with N;
+    - "auto": "multigrid" from AUTO_MULTIGRID_FROM unknowns on, "mic" below.
 
     ``pos`` and ``spacing`` are used by "multigrid" only.
     The triangular ones work in reverse Cuthill-McKee order (``REORDER``). All but "amg"
@@ -645,6 +649,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     """
     x = np.array(x0, dtype=np.float64, copy=True)
     b = np.ascontiguousarray(b, dtype=np.float64)
+    if preconditioner == "auto":
+        preconditioner = "multigrid" if A.shape[0] >= AUTO_MULTIGRID_FROM else "mic"
     if preconditioner == "jacobi":
         it, res = pcg_jacobi(A.indptr, A.indices, A.data, diag_pos, b, x, rtol, maxiter)
         return x, int(it), float(res)
