@@ -37,6 +37,7 @@ def main(argv=None):
     ap.add_argument("factors", nargs="+", type=float)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--cache", default=DEFAULT_CACHE)
+    ap.add_argument("--no-mic", action="store_true", help="multigrid only (mic columns empty)")
     a = ap.parse_args(argv)
     print("| unknowns | nnz | start | mic it | mic ms | mg it | mg setup ms | mg solve ms | mg total ms | levels |")
     print("|---:|---:|---|---:|---:|---:|---:|---:|---:|---|")
@@ -47,7 +48,10 @@ def main(argv=None):
         Hierarchy(A, pos, l0)  # compile / warm
         t_setup, H = best(lambda: Hierarchy(A, pos, l0), n)
         for name, guess in (("cold", np.zeros(m)), ("warm", x0)):
-            t_mic, (x, it_mic, res) = best(lambda: ppe.solve_spd(A, dp, b, guess, 1e-8, 5000, "mic"), n)
+            if a.no_mic:
+                t_mic, it_mic, res = float("nan"), "-", 0.0
+            else:
+                t_mic, (x, it_mic, res) = best(lambda: ppe.solve_spd(A, dp, b, guess, 1e-8, 5000, "mic"), n)
             t_mg, (it_mg, res_mg) = best(lambda: H.pcg(A, b, guess.copy(), 1e-8, 5000), n)
             assert res <= 1e-8 and res_mg <= 1e-8
             print(f"| {m} | {A.nnz} | {name} | {it_mic} | {t_mic:.1f} | {it_mg} | {t_setup:.1f} | {t_mg:.1f} | "

@@ -172,7 +172,7 @@ class Solver(_Section):
     real_pressure_form: Literal["divergence", "least_squares"] = "divergence"
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
-    # "multigrid": iterations flat in N, faster from ~11 k unknowns on; "auto": multigrid from
+    # "multigrid": iterations flat in N, faster from ~10 k unknowns on; "auto": multigrid from
     # ppe.AUTO_MULTIGRID_FROM unknowns on, mic below (docs/performance.md)
     preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid", "auto"] = "mic"
     neighbor_skin: float = Field(default=0.4, ge=0, le=2.0)  # Verlet skin, in l0

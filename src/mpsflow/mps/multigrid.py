@@ -12,8 +12,8 @@ O(N) compiled pass:
 * down to at most ``coarse_size`` unknowns, solved by a dense Cholesky factor.
 
 The preconditioner is one symmetric cycle per CG iteration (forward Gauss-Seidel before,
-backward after, the coarse correction scaled by ``omega`` = 1.5, the over-correction that plain
-aggregation needs): a V-cycle on the finest level and a W-cycle (``gamma`` = 2 coarse
+backward after, the coarse correction scaled by ``omega`` = 1.9 on the finest level and 1.4
+below, the over-correction that plain aggregation needs): a V-cycle on the finest level and a W-cycle (``gamma`` = 2 coarse
 corrections) below it, which keeps the iteration count flat in N at ~1.2 times the V-cycle's
 cost. It is symmetric and positive definite, so CG stays valid. Everything is serial (on the
 shared 2-core machine the ``prange`` kernels lost against serial ones, docs/performance.md).
@@ -25,7 +25,8 @@ import numpy as np
 
 CELL = 2.0  # level-1 cell width in l0
 COARSE_SIZE = 200
-OMEGA = 1.5  # over-correction factor of the coarse-grid correction
+OMEGA_FINE = 1.9  # over-correction factor of the coarse-grid correction on the finest level
+OMEGA = 1.4  # and on the coarser levels
 GAMMA = 2  # coarse corrections per level below the finest (2: W-cycle there)
 MAX_LEVELS = 30
 
@@ -284,20 +285,21 @@ class Hierarchy:
         self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int64)
         self.chol = _dense_cholesky(ptrs[-1], idxs[-1], vals[-1])
 
-    def pcg(self, A, b, x, rtol, maxiter, omega=None, gamma=None):
+    def pcg(self, A, b, x, rtol, maxiter, omega0=None, omega=None, gamma=None):
         """CG on A x = b preconditioned by this hierarchy, x updated in place; (iterations, residual)."""
         return pcg_mg(A.indptr, A.indices, A.data, self.ro, self.ptr, self.mid, self.idx, self.val, self.dinv,
-                      self.agg, self.chol, OMEGA if omega is None else omega, GAMMA if gamma is None else gamma,
-                      b, x, rtol, maxiter)
+                      self.agg, self.chol, OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
+                      GAMMA if gamma is None else gamma, b, x, rtol, maxiter)
 
-    def apply(self, r, omega=None, gamma=None):
+    def apply(self, r, omega0=None, omega=None, gamma=None):
         """z = M^-1 r, one cycle (for tests and inspection)."""
         tot = int(self.ro[-1])
         b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(tot)
         m = self.sizes[0]
         b[:m] = r
         _cycle(self.ro, self.ptr, self.mid, self.idx, self.val, self.dinv, self.agg, self.chol,
-               OMEGA if omega is None else omega, GAMMA if gamma is None else gamma, b, x, t)
+               OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
+               GAMMA if gamma is None else gamma, b, x, t)
         return x[:m].copy()
 
     def prolongation(self, l):
@@ -367,9 +369,10 @@ def _coarse_solve(chol, r0, n, b, x, t):
 
 
 @nb.njit(cache=True)
-def _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
+def _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega0, omega, gamma, b, x, t):
     """x_0 = M^-1 b_0, one cycle. On each level l (from x_l = 0): a forward Gauss-Seidel sweep,
-    coarse corrections x_l += omega P x_{l+1} (one on the finest level and above the coarsest,
+    coarse corrections x_l += omega P x_{l+1} (``omega0`` on the finest level; one correction
+    there and above the coarsest,
     which is solved exactly; ``gamma`` elsewhere, each on the new residual), a backward sweep:
     a symmetric positive definite operator.
 
@@ -414,8 +417,9 @@ def _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
         # back on level l from level l + 1
         c0 = ro[l + 1]
         nc = ro[l + 2] - c0
+        om = omega0 if l == 0 else omega
         for i in range(n):
-            x[r0 + i] += omega * x[c0 + agg[r0 + i]]
+            x[r0 + i] += om * x[c0 + agg[r0 + i]]
         count[l] += 1
         visits = 1 if (l == 0 or l + 2 == L) else gamma
         if count[l] < visits:  # the next visit corrects the new residual b_l - A_l x_l
@@ -442,7 +446,8 @@ def _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, t):
 
 
 @nb.njit(cache=True)
-def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, b, x, rtol, maxiter):
+def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega0, omega, gamma, b, x, rtol,
+           maxiter):
     """CG preconditioned by one multigrid cycle (:func:`_cycle`) per iteration, for eq 41's
     matrix A (CSR, any row order), from the initial guess ``x`` (updated in place).
 
@@ -476,7 +481,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega
         res = np.sqrt(rr) / bnorm
         if res <= rtol or it >= maxiter:
             return it, res
-        _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
+        _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt)
         rz = 0.0
         for i in range(m):
             p[i] = wx[i]
@@ -499,7 +504,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega
             it += 1
             if np.sqrt(rr) <= rtol * bnorm:
                 break
-            _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega, gamma, wb, wx, wt)
+            _cycle(ro, ptr, mid, idx, val, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt)
             rz_new = 0.0
             for i in range(m):
                 rz_new += r[i] * wx[i]
@@ -508,10 +513,3 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx, val, dinv, agg, chol, omega
             for i in range(m):
                 p[i] = wx[i] + beta * p[i]
 
-
-def solve(A, b, x0, rtol, maxiter, pos=None, spacing=None, omega=None, gamma=None, **kw):
-    """Multigrid-preconditioned CG for eq 41's matrix; returns (x, iterations, residual, hierarchy)."""
-    H = Hierarchy(A, pos, spacing, **kw)
-    x = np.array(x0, dtype=np.float64, copy=True)
-    it, res = H.pcg(A, np.ascontiguousarray(b, dtype=np.float64), x, rtol, maxiter, omega, gamma)
-    return x, int(it), float(res), H

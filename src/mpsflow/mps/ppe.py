@@ -620,8 +620,8 @@ MIC_TAU = 0.97
 MIC_SIGMA = 0.25
 REORDER = True
 # "auto": multigrid from this many unknowns on, mic below (the measured cross-over of the two on
-# dam_break_2d systems lies between 5.5 k and 11 k unknowns; docs/performance.md)
-AUTO_MULTIGRID_FROM = 12_000
+# dam_break_2d systems lies near 5.5 k unknowns, where they are even; docs/performance.md)
+AUTO_MULTIGRID_FROM = 8_000
 
 
 def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
@@ -640,7 +640,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     - "multigrid": aggregation multigrid (:mod:`.multigrid`), set up on every call in
       compiled O(N) passes: with ``pos`` (the unknowns' positions, m x dim) and ``spacing``
       (l0) the unknowns are aggregated by cells 2 l0 wide, without them by a greedy graph
-      aggregation; one cycle per CG iteration. Its iterations do not grow with N;
+      aggregation; one cycle per CG iteration. Its iterations do not grow with N (seed eq 41's
+      matrix: 11-14 from 5 k to 1.3 M unknowns);
     - "auto": "multigrid" from AUTO_MULTIGRID_FROM unknowns on, "mic" below.
 
     ``pos`` and ``spacing`` are used by "multigrid" only.
