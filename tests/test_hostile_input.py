@@ -116,7 +116,7 @@ BAD_VALUES = {
     "solver.clamp_negative_pressure": bad_bool,
     "solver.tolerance": bad_float(lo=0, hi=1),
     "solver.max_iterations": bad_int(lo=1),
-    "solver.preconditioner": bad_enum("jacobi", "ssor", "dic", "mic", "ic0", "amg"),
+    "solver.preconditioner": bad_enum("jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid", "auto"),
     "solver.neighbor_skin": bad_float(lo=0, lo_incl=True, hi=2, hi_incl=True),
     "output.interval": bad_float(lo=0, finite=True),
     "output.vtu": bad_bool,
