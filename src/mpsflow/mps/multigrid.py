@@ -12,10 +12,11 @@ O(N) compiled pass:
 * down to at most ``coarse_size`` unknowns, solved by a dense Cholesky factor.
 
 The preconditioner is one symmetric cycle per CG iteration (forward Gauss-Seidel before,
-backward after, the coarse correction scaled by ``omega`` = 1.9 on the finest level and 1.4
-below, the over-correction that plain aggregation needs): a V-cycle on the finest level and a W-cycle (``gamma`` = 2 coarse
-corrections) below it, which keeps the iteration count flat in N at ~1.2 times the V-cycle's
-cost. It is symmetric and positive definite, so CG stays valid. Everything is serial (on the
+backward after, the coarse correction scaled by 1.9 on the finest level and 1.4 below, the
+over-correction that plain aggregation needs): a V-cycle on the finest level and a W-cycle
+(``gamma`` = 2 coarse corrections) below it, which keeps the iteration count flat in N (11-14
+from 5 k to 1.3 M unknowns) for 10-25% more than the V-cycle's cost. It is symmetric and
+positive definite, so CG stays valid. Everything is serial (on the
 shared 2-core machine the ``prange`` kernels lost against serial ones, docs/performance.md).
 """
 from __future__ import annotations
@@ -233,11 +234,12 @@ def _dense_cholesky(indptr, indices, data):
 
 
 class Hierarchy:
-    """The levels of the aggregation multigrid, concatenated for the compiled V-cycle.
+    """The levels of the aggregation multigrid, concatenated for the compiled cycle.
 
     Level l's rows are ``ro[l]:ro[l+1]`` of the row arrays and its entries ``no[l]:no[l+1]``
     of the entry arrays (column indices local to the level); ``agg[ro[l] + i]`` is row i's
-    aggregate on level l+1. The last level is solved by the dense Cholesky factor ``chol``.
+    aggregate on level l+1; each row's entries are split at the diagonal (``mid``). The last
+    level is solved by the dense Cholesky factor ``chol``.
     """
 
     def __init__(self, A, pos=None, spacing=None, cell=CELL, coarse_size=COARSE_SIZE, theta=0.25):
