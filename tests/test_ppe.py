@@ -263,5 +263,5 @@ def test_auto_picks_by_size(dam_break_sizes, monkeypatch):
     it_mic = ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "mic")[1]
     it_mg = ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "multigrid", pos=pos, spacing=l0)[1]
     assert ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "auto", pos=pos, spacing=l0)[1] == it_mic
-    monkeypatch.setattr(ppe, "AUTO_MULTIGRID_FROM", 1000)
+    monkeypatch.setattr(ppe, "AUTO_MULTIGRID_FROM", {2: 1000, 3: 1000})
     assert ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "auto", pos=pos, spacing=l0)[1] == it_mg

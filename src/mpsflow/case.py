@@ -192,9 +192,10 @@ class Solver(_Section):
     real_pressure_form: Literal["divergence", "least_squares"] = "divergence"
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
-    # "multigrid": iterations flat in N, faster from ~10 k unknowns on; "auto": multigrid from
-    # ppe.AUTO_MULTIGRID_FROM unknowns on, mic below (docs/performance.md)
-    preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid", "auto"] = "mic"
+    # "multigrid": iterations flat in N, faster from ~10 k unknowns on in 2D; "auto" (the
+    # default): multigrid from ppe.AUTO_MULTIGRID_FROM[dim] unknowns on (8 000 in 2D, 100 000 in
+    # 3D), mic below, so the shipped dam_break_2d still solves with mic (docs/performance.md)
+    preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid", "auto"] = "auto"
     neighbor_skin: float = Field(default=0.4, ge=0, le=2.0)  # Verlet skin, in l0
 
 

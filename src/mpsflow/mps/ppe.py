@@ -650,9 +650,11 @@ SSOR_OMEGA = 1.5
 MIC_TAU = 0.97
 MIC_SIGMA = 0.25
 REORDER = True
-# "auto": multigrid from this many unknowns on, mic below (the measured cross-over of the two on
-# dam_break_2d systems lies near 5.5 k unknowns, where they are even; docs/performance.md)
-AUTO_MULTIGRID_FROM = 8_000
+# "auto": multigrid from this many unknowns on, mic below, by dimension. 2D: the measured
+# cross-over on dam_break_2d systems lies near 5.5 k unknowns, where the two are even; 3D: even
+# at dam_break_3d's 75 k particles (mic 14.2, multigrid 14.9 CPU us per particle-step, one
+# thread, fifth session), mic faster at 6 k unknowns (docs/performance.md)
+AUTO_MULTIGRID_FROM = {2: 8_000, 3: 100_000}
 
 
 def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
@@ -673,7 +675,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
       (l0) the unknowns are aggregated by cells 2 l0 wide, without them by a greedy graph
       aggregation; one cycle per CG iteration. Its iterations do not grow with N (seed eq 41's
       matrix: 11-14 from 5 k to 1.3 M unknowns);
-    - "auto": "multigrid" from AUTO_MULTIGRID_FROM unknowns on, "mic" below.
+    - "auto": "multigrid" from AUTO_MULTIGRID_FROM[dim] unknowns on, "mic" below (dim from
+      ``pos``, 2 without it).
 
     ``pos`` and ``spacing`` are used by "multigrid" only.
     The triangular ones work in reverse Cuthill-McKee order (``REORDER``). All but "amg"
@@ -682,7 +685,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     x = np.array(x0, dtype=np.float64, copy=True)
     b = np.ascontiguousarray(b, dtype=np.float64)
     if preconditioner == "auto":
-        preconditioner = "multigrid" if A.shape[0] >= AUTO_MULTIGRID_FROM else "mic"
+        dim = 2 if pos is None else int(np.shape(pos)[1])
+        preconditioner = "multigrid" if A.shape[0] >= AUTO_MULTIGRID_FROM.get(dim, 8_000) else "mic"
     if preconditioner == "jacobi":
         it, res = pcg_jacobi(A.indptr, A.indices, A.data, diag_pos, b, x, rtol, maxiter)
         return x, int(it), float(res)
