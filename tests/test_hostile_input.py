@@ -107,7 +107,7 @@ BAD_VALUES = {
     "solver.re_gradient": bad_float(lo=1, hi=5, hi_incl=True),
     "solver.re_laplacian": bad_float(lo=1, hi=5, hi_incl=True),
     "solver.surface_threshold": bad_float(lo=0, hi=1),
-    "solver.surface_detection": bad_enum("number_density", "distribution"),
+    "solver.surface_detection": bad_enum("number_density", "distribution", "count", "count_wall"),
     "solver.relaxation": bad_float(lo=0, hi=1, hi_incl=True),
     "solver.source": bad_enum("number_density", "mixed"),
     "solver.compressibility": bad_float(lo=0, lo_incl=True, finite=True),

@@ -48,7 +48,8 @@ def test_still_water_at_the_coarser_spacing_and_koshizuka_oka_for_comparison():
     until the fourth session) does not (measured 6.5%)."""
     out = {}
     for name, extra in [("default", []), ("K&O + shifting", ['solver.source="number_density"', 'solver.gradient="min"',
-                                                             "solver.dynamic_stabilization=0.0"])]:
+                                                             "solver.dynamic_stabilization=0.0",
+                                                             'solver.surface_detection="number_density"'])]:
         case = mpsflow.load_case("hydrostatic_2d", QUIET + ["particles.spacing=0.02", "time.end=1.0",
                                                             "output.interval=0.5"] + extra)
         res = mpsflow.run(case)

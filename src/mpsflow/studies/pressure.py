@@ -26,7 +26,8 @@ from ..errors import SimulationError
 from ..validation import impact_metrics, lobovsky_pressure
 
 # Koshizuka & Oka's scheme: number-density source, eq 19 with the P^ floor, no stabilisation
-KO = ['solver.source="number_density"', 'solver.gradient="min"', "solver.dynamic_stabilization=0.0"]
+KO = ['solver.source="number_density"', 'solver.gradient="min"', "solver.dynamic_stabilization=0.0",
+      'solver.surface_detection="number_density"']
 SCHEMES = {
     "standard": KO + ["solver.shifting=0.0"],
     "shifting": KO + ["solver.shifting=0.02"],  # the default until the fourth session
