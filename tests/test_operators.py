@@ -93,6 +93,53 @@ def test_renormalised_gradient_is_exact_for_linear_fields_on_disordered_particle
     assert np.abs(g - a).max() < 1e-9  # everywhere, edges and corners included
 
 
+def _disordered(seed=3):
+    l0 = 0.01
+    rng = np.random.default_rng(seed)
+    pos = lattice(2, 13, l0) + 0.15 * l0 * rng.standard_normal((169, 2))
+    re = 2.1 * l0
+    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.0)
+    nl.build(pos)
+    n0, _ = op.lattice_constants(2, re, l0)
+    return pos, nl, re, 2 / n0
+
+
+def test_renormalised_divergence_is_exact_for_linear_fields_on_disordered_particles():
+    pos, nl, re, coef = _disordered()
+    a = np.array([[3.0, -2.0], [0.5, 4.0]])
+    u = pos @ a.T + 1.0  # u_c = a[c, :] . r, div u = trace a = 7
+    every = np.ones(len(pos), bool)
+    div = op.divergence_renormalised(pos, u, nl.ptr, nl.idx, re, coef, every, every, np.zeros(2))
+    assert np.abs(div - np.trace(a)).max() < 1e-9
+    plain = op.divergence(pos, u, nl.ptr, nl.idx, re, coef, every, every, np.zeros(2))
+    assert np.abs(plain - np.trace(a)).max() > 0.1  # eq 19's form is not (the reason for the option)
+
+
+def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
+    """The least-squares real pressure's matrix G P equals gradient_renormalised on its rows and the
+    plain eq 19 on the others; the columns of P = 0 (free surface) particles are left out."""
+    pos, nl, re, coef = _disordered(5)
+    n = len(pos)
+    rng = np.random.default_rng(1)
+    phi = rng.standard_normal(n)
+    surface = np.zeros(n, bool)
+    surface[:13] = True
+    phi[surface] = 0.0
+    unknown = np.full(n, -1, np.int64)
+    unknown[~surface] = np.arange((~surface).sum())
+    rows_of = np.arange(n, dtype=np.int64)
+    renorm = np.arange(n) % 2 == 0
+    every = np.ones(n, bool)
+    r, c, v = op.gradient_renormalised_matrix_coo(pos, nl.ptr, nl.idx, re, coef, rows_of, unknown, every, renorm,
+                                                  np.zeros(2))
+    gp = np.zeros(2 * n)
+    np.add.at(gp, r, v * phi[~surface][c])
+    gp = gp.reshape(n, 2)
+    want = op.gradient_renormalised(pos, phi, nl.ptr, nl.idx, re, coef, every, renorm, np.zeros(2))
+    want += op.gradient(pos, phi, nl.ptr, nl.idx, re, coef, every, ~renorm, np.zeros(2), False)
+    assert np.abs(gp - want).max() < 1e-9 * np.abs(want).max()
+
+
 def test_dynamic_stabilization_restores_a_close_pair_and_conserves_momentum():
     """DS (Tsuruta, Khayyer & Gotoh 2013): a pair at 0.6 l0 is put at d_DS = 0.9 l0 in one step
     with equal and opposite velocity changes; a particle beyond d_DS is untouched."""

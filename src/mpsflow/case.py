@@ -154,6 +154,9 @@ class Solver(_Section):
     # Oka); "renormalised_interior": (P_j - P_i) times the inverse moment matrix (exact for a linear
     # P at any positions) off the free-surface layer, "min" in it (docs/pressure-study.md)
     gradient: Literal["min", "renormalised_interior"] = "renormalised_interior"
+    # velocity divergence of the "mixed" source and of the divergence-form real pressure: "plain"
+    # (eq 19's inner-product form) or "renormalised" (the trace of the moment-corrected gradient)
+    divergence: Literal["plain", "renormalised"] = "plain"
     # dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013): pairs closer than this many l0 get a
     # momentum-conserving velocity change that restores ``dynamic_stabilization_strength`` of the
     # distance deficit in one step (1 = Tsuruta's full restoration); 0 = off. The square particle

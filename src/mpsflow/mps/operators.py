@@ -268,6 +268,44 @@ def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
     return out
 
 
+@nb.njit(cache=True, parallel=True)
+def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
+    """Renormalised divergence model, the trace of the renormalised velocity gradient:
+    <div u>_i = tr(L_i T_i), T_i = (d/n0) sum_j r_ij (x) (u_j - u_i) w(r_ij) / |r_ij|^2, with the
+    moment matrix inverse L_i of ``gradient_renormalised`` (exact for a linear u at any
+    positions); eq 19's inner-product form (``divergence``) where the moment matrix is near
+    singular (det < 1e-3)."""
+    n, dim = pos.shape
+    out = np.zeros(n)
+    for i in nb.prange(n):
+        if not dst[i]:
+            continue
+        d = np.empty(dim)
+        t = np.zeros((dim, dim))
+        m = np.zeros((dim, dim))
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = separation(pos, i, j, period, d)
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            for a in range(dim):
+                for b in range(dim):
+                    t[a, b] += coef * d[a] * (u[j, b] - u[i, b]) * w / r2
+                    m[a, b] += coef * w * d[a] * d[b] / r2
+        if np.linalg.det(m) > 1e-3:
+            c = np.linalg.solve(m, t)  # L T
+        else:
+            c = t
+        s = 0.0
+        for a in range(dim):
+            s += c[a, a]
+        out[i] = s
+    return out
+
+
 @nb.njit(cache=True)
 def gradient_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, period):
     """The plain gradient model (eq 19, phi^_i = phi_i) as a sparse matrix over the unknowns:
@@ -304,6 +342,75 @@ def gradient_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, period):
                     r_out[k] = dim * ri + a
                     c_out[k] = unknown[j]
                     v_out[k] = f * d[a]
+                    k += 1
+        if unknown[i] >= 0:
+            for a in range(dim):
+                r_out[k] = dim * ri + a
+                c_out[k] = unknown[i]
+                v_out[k] = diag[a]
+                k += 1
+    return r_out[:k], c_out[:k], v_out[:k]
+
+
+@nb.njit(cache=True)
+def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, renorm, period):
+    """The gradient of the velocity correction as a sparse matrix over the unknowns: the
+    renormalised model (``gradient_renormalised``: L_i times eq 19 with phi^_i = phi_i) on the rows
+    with ``renorm[i]``, the plain eq 19 on the others. <grad P>_i = sum_j G_ij P_j for the particles
+    with rows_of[i] >= 0 (d rows each, from d * rows_of[i]); neighbours with unknown[j] < 0 hold
+    P = 0 (free surface) and add only to the diagonal term. Returns COO triplets (row, col, value)."""
+    n, dim = pos.shape
+    cap = 0
+    for i in range(n):
+        if rows_of[i] >= 0:
+            cap += (ptr[i + 1] - ptr[i] + 1) * dim
+    r_out = np.empty(cap, np.int64)
+    c_out = np.empty(cap, np.int64)
+    v_out = np.empty(cap)
+    k = 0
+    d = np.empty(dim)
+    lmat = np.empty((dim, dim))
+    for i in range(n):
+        ri = rows_of[i]
+        if ri < 0:
+            continue
+        for a in range(dim):
+            for b in range(dim):
+                lmat[a, b] = 1.0 if a == b else 0.0
+        if renorm[i]:
+            m = np.zeros((dim, dim))
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = separation(pos, i, j, period, d)
+                w = weight(np.sqrt(r2), re)
+                if w == 0.0:
+                    continue
+                for a in range(dim):
+                    for b in range(dim):
+                        m[a, b] += coef * w * d[a] * d[b] / r2
+            if np.linalg.det(m) > 1e-3:
+                lmat[:, :] = np.linalg.inv(m)
+        diag = np.zeros(dim)
+        for q in range(ptr[i], ptr[i + 1]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            r2 = separation(pos, i, j, period, d)
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            f = coef * w / r2
+            for a in range(dim):
+                e = 0.0
+                for b in range(dim):
+                    e += lmat[a, b] * d[b]
+                diag[a] -= f * e
+                if unknown[j] >= 0:
+                    r_out[k] = dim * ri + a
+                    c_out[k] = unknown[j]
+                    v_out[k] = f * e
                     k += 1
         if unknown[i] >= 0:
             for a in range(dim):

@@ -21,6 +21,9 @@ from ..simulation import ParticleSimulation
 from . import operators as op
 from .ppe import anchor_floating_clusters, assemble_ppe, solve_spd
 
+REAL_PRESSURE_PRECONDITIONER = "jacobi"  # for the least-squares normal equations (not an M-matrix)
+REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
+
 
 class MPSSimulation(ParticleSimulation):
     def __init__(self, case):
@@ -155,9 +158,15 @@ class MPSSimulation(ParticleSimulation):
             return (self.density_from_deformation(pos) - self.rho0) + s.mixed_relaxation * err
         v = vel.copy()
         v[~self.fluid] = 0.0
-        div = op.divergence(pos, v, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
-                            self._carries_pressure, self._carries_pressure, self.period)
-        return -dt * self.rho0 * div + s.mixed_relaxation * err
+        return -dt * self.rho0 * self.divergence(pos, v) + s.mixed_relaxation * err
+
+    def divergence(self, pos, u):
+        """<div u> on the fluid and wall particles at ``pos``: eq 19's inner-product form, or with
+        ``solver.divergence = "renormalised"`` the trace of the renormalised gradient (first-order
+        consistent on any arrangement)."""
+        f = op.divergence_renormalised if self.case.solver.divergence == "renormalised" else op.divergence
+        return f(pos, u, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef, self._carries_pressure,
+                 self._carries_pressure, self.period)
 
     def real_pressure(self, pos, dv, dt, x0):
         """The next pressure P[n+1] (seed sections 25-26) at the new positions U[n+1].
@@ -170,8 +179,7 @@ class MPSSimulation(ParticleSimulation):
         ptr, idx = self._neighbors(pos)
         t = _time.perf_counter()
         n_new = op.number_density(pos, ptr, idx, self.re_n, self.period)
-        div = op.divergence(pos, dv, ptr, idx, self.re_g, self.grad_coef, self._carries_pressure,
-                            self._carries_pressure, self.period)
+        div = self.divergence(pos, dv)
         self.timers["operators"] += _time.perf_counter() - t
         if self.case.solver.real_pressure_form == "least_squares":
             return self.real_pressure_least_squares(pos, dv, dt, n_new, x0)
@@ -180,32 +188,59 @@ class MPSSimulation(ParticleSimulation):
 
     def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref):
         """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
-        U[n+1] (plain eq 19 gradient), P = 0 on the free surface. Components the fluid rows do not
-        determine (deep wall particles) are held near ``p_ref`` by a small Tikhonov term."""
+        U[n+1] (seed section 26, grad_{U[n+1]} P[n+1] = -(rho0/tau) V'), P = 0 on the free surface of
+        U[n+1]. <grad P> is the matrix G of the velocity correction's model (``gradient_matrix``), so
+        a pressure that the correction reproduces exactly (a linear one with the renormalised
+        model) is recovered exactly. Solved as the normal equations
+        (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by preconditioned CG from ``p_ref``
+        (P*): delta = 1e-3 of G's rms column norm holds the unknowns no fluid row sees (wall
+        particles out of every fluid particle's reach) at p_ref."""
         import scipy.sparse as sp
-        from scipy.sparse.linalg import lsqr
 
         s = self.case.solver
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_new)
         unknown_mask, unknown, m = self.number_unknowns(surface)
-        rows_of = np.full(self.n, -1, np.int64)
-        rows_of[self.fluid] = np.arange(int(self.fluid.sum()))
-        r, c, v = op.gradient_matrix_coo(pos, self.nlist.ptr, self.nlist.idx, self.re_g, self.grad_coef,
-                                         rows_of, unknown, self._carries_pressure, self.period)
-        G = sp.csr_matrix((v, (r, c)), shape=(self.dim * int(self.fluid.sum()), m))
+        G = self.gradient_matrix(pos, unknown, m, surface)
         x_ref = p_ref[unknown_mask]
         target = -(self.rho0 / dt) * dv[self.fluid].ravel()
-        scale = float(np.sqrt(G.multiply(G).sum() / max(m, 1)))
-        sol = lsqr(G, target - G @ x_ref, damp=1e-3 * scale, atol=s.tolerance, btol=s.tolerance,
-                   iter_lim=s.max_iterations)
-        self.stats.setdefault("real_pressure_iterations", []).append(int(sol[2]))
+        col2 = np.asarray(G.multiply(G).sum(axis=0)).ravel()
+        damp2 = 1e-6 * float(col2.sum()) / max(m, 1)
+        N = (G.T @ G + damp2 * sp.identity(m, format="csr")).tocsr()
+        N.sort_indices()
+        rows = np.repeat(np.arange(m), np.diff(N.indptr))
+        diag_pos = np.flatnonzero(N.indices == rows).astype(np.int64)
+        rhs = G.T @ (target - G @ x_ref)
+        # the accuracy of a solve from zero to s.tolerance: relative to G^T b, not to the small rhs
+        rtol = min(0.5, REAL_PRESSURE_TOLERANCE * np.linalg.norm(G.T @ target) / max(np.linalg.norm(rhs), 1e-300))
+        y, it, res = solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations, REAL_PRESSURE_PRECONDITIONER)
+        self.stats.setdefault("real_pressure_iterations", []).append(int(it))
         p = np.zeros(self.n)
-        p[unknown_mask] = x_ref + sol[0]
+        p[unknown_mask] = x_ref + y
+        if not surface.any():  # no free surface (periodic or closed box): mean fluid pressure = 0
+            p[unknown_mask] -= p[self.fluid].mean()
         if s.clamp_negative_pressure:
             p[p < 0] = 0.0
         self.timers["ppe_solve"] += _time.perf_counter() - t
         return p, surface
+
+    def gradient_matrix(self, pos, unknown, m, surface):
+        """The velocity correction's gradient model as a sparse (dim * fluid) x m matrix over the
+        pressure unknowns at ``pos``: renormalised off the free-surface layer with
+        ``gradient = "renormalised_interior"``, plain eq 19 elsewhere (the P^ floor is not linear)."""
+        import scipy.sparse as sp
+
+        ptr, idx = self.nlist.ptr, self.nlist.idx
+        nf = int(self.fluid.sum())
+        rows_of = np.full(self.n, -1, np.int64)
+        rows_of[self.fluid] = np.arange(nf)
+        if self.case.solver.gradient == "renormalised_interior":
+            renorm = self.fluid & ~op.near_mask(pos, ptr, idx, self.re_g, surface, self.fluid, self.period)
+        else:
+            renorm = np.zeros(self.n, np.bool_)
+        r, c, v = op.gradient_renormalised_matrix_coo(pos, ptr, idx, self.re_g, self.grad_coef, rows_of, unknown,
+                                                      self._carries_pressure, renorm, self.period)
+        return sp.csr_matrix((v, (r, c)), shape=(self.dim * nf, m))
 
     def correction(self, pos, p, dt, surface=None):
         """Velocity modifier V' = -(tau/rho0) <grad P*>_{U*} (eqs 26, 31). Gradient model by
@@ -285,7 +320,8 @@ class MPSSimulation(ParticleSimulation):
         self.number_density = n_star
         self.free_surface = surface
         if s.real_pressure:
-            self.pressure, self.free_surface = self.real_pressure(pos, dv, dt, self.pressure)
+            # from (and, for the least-squares form, anchored at) P*, the nearest known field
+            self.pressure, self.free_surface = self.real_pressure(pos, dv, dt, p)
         else:
             self.pressure = p
         self.time += dt
