@@ -23,3 +23,25 @@ def test_least_squares_real_pressure_is_hydrostatic():
     assert abs(c / a - H) < 0.02
     assert resid < 0.03
     assert not np.allclose(sim.pressure, sim.pressure_temporal)  # it is a different field from P*
+
+
+def test_least_squares_real_pressure_is_the_taylor_green_pressure():
+    """Periodic Taylor-Green vortex (Re = 100): early on, P[n+1] is the analytic
+    p = -rho U^2 e^{2bt} (cos 4 pi x + cos 4 pi y)/4 (mean removed) to a few per cent of its peak."""
+    import math
+
+    case = mpsflow.load_case("taylor_green_2d", ["solver.real_pressure=true", "solver.real_pressure_form=least_squares",
+                                                 "particles.spacing=0.04"])
+    sim = make_simulation(case)
+    while sim.time < 0.05:
+        sim.step(sim.stable_dt())
+    f = sim.fluid
+    x, y = sim.pos[f, 0], sim.pos[f, 1]
+    b = -8 * math.pi ** 2 / 100
+    pe = -math.exp(2 * b * sim.time) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
+    pe -= pe.mean()
+    p = sim.pressure[f] - sim.pressure[f].mean()
+    l1 = np.abs(p - pe).mean() / np.abs(pe).max()
+    print(f"\nTaylor-Green P[n+1] at t = {sim.time:.3f}: L1 {l1:.4f} of max |p_e|")
+    assert l1 < 0.1
+    assert sim.stats["real_pressure_iterations"][-1] < 200

@@ -21,7 +21,7 @@ from ..simulation import ParticleSimulation
 from . import operators as op
 from .ppe import anchor_floating_clusters, assemble_ppe, solve_spd
 
-REAL_PRESSURE_PRECONDITIONER = "jacobi"  # for the least-squares normal equations (not an M-matrix)
+REAL_PRESSURE_PRECONDITIONER = "ssor"  # normal equations (not an M-matrix): 82 iterations a step against Jacobi's 172, ic0 breaks down
 REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
 
 
@@ -212,6 +212,8 @@ class MPSSimulation(ParticleSimulation):
         diag_pos = np.flatnonzero(N.indices == rows).astype(np.int64)
         rhs = G.T @ (target - G @ x_ref)
         # the accuracy of a solve from zero to s.tolerance: relative to G^T b, not to the small rhs
+        self.timers["real_pressure_assembly"] = self.timers.get("real_pressure_assembly", 0.0) + _time.perf_counter() - t
+        t = _time.perf_counter()
         rtol = min(0.5, REAL_PRESSURE_TOLERANCE * np.linalg.norm(G.T @ target) / max(np.linalg.norm(rhs), 1e-300))
         y, it, res = solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations, REAL_PRESSURE_PRECONDITIONER)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
@@ -221,7 +223,7 @@ class MPSSimulation(ParticleSimulation):
             p[unknown_mask] -= p[self.fluid].mean()
         if s.clamp_negative_pressure:
             p[p < 0] = 0.0
-        self.timers["ppe_solve"] += _time.perf_counter() - t
+        self.timers["real_pressure_solve"] = self.timers.get("real_pressure_solve", 0.0) + _time.perf_counter() - t
         return p, surface
 
     def gradient_matrix(self, pos, unknown, m, surface):
