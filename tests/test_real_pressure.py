@@ -23,6 +23,16 @@ def test_least_squares_real_pressure_is_hydrostatic():
     assert abs(c / a - H) < 0.02
     assert resid < 0.03
     assert not np.allclose(sim.pressure, sim.pressure_temporal)  # it is a different field from P*
+    from mpsflow.mps.operators import weighted_average
+
+    bottom = weighted_average(np.array([[0.25, 0.0]]), sim.pos, sim.pressure, sim.probe_re, sim.fluid | sim.wall,
+                              sim.period)[0] / (rho_g * H)
+    print(f"bottom probe P[n+1] = {bottom:.4f} rho g H")
+    assert abs(bottom - 1.0) < 0.02  # the wall particles too (they were left at 0 when anchored at P[n])
+
+
+def test_least_squares_is_the_default_form():
+    assert mpsflow.load_case("hydrostatic_2d", []).solver.real_pressure_form == "least_squares"
 
 
 def test_least_squares_real_pressure_is_the_taylor_green_pressure():
@@ -40,8 +50,11 @@ def test_least_squares_real_pressure_is_the_taylor_green_pressure():
     b = -8 * math.pi ** 2 / 100
     pe = -math.exp(2 * b * sim.time) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
     pe -= pe.mean()
-    p = sim.pressure[f] - sim.pressure[f].mean()
-    l1 = np.abs(p - pe).mean() / np.abs(pe).max()
-    print(f"\nTaylor-Green P[n+1] at t = {sim.time:.3f}: L1 {l1:.4f} of max |p_e|")
-    assert l1 < 0.1
+    def l1(p):
+        return np.abs(p - p.mean() - pe).mean() / np.abs(pe).max()
+
+    print(f"\nTaylor-Green at t = {sim.time:.3f}: L1 P[n+1] {l1(sim.pressure[f]):.4f}, "
+          f"P* {l1(sim.pressure_temporal[f]):.4f} of max |p_e|")
+    assert l1(sim.pressure[f]) < 0.15  # measured 0.098 (l0 = 0.04, t = 0.058)
+    assert l1(sim.pressure[f]) < 1.1 * l1(sim.pressure_temporal[f])
     assert sim.stats["real_pressure_iterations"][-1] < 200

@@ -170,9 +170,14 @@ class Solver(_Section):
     # seed sections 25-26: report the pressure P[n+1] that satisfies the time-discrete N-S
     # equation at the new positions U[n+1], instead of the temporary P* (eq 41)
     real_pressure: bool = False
-    # "divergence": -tau lap P = rho0 div V' (the seed's eqs 31-32 applied at U[n+1]);
-    # "least_squares": P minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 (plain eq 19 gradient)
-    real_pressure_form: Literal["divergence", "least_squares"] = "divergence"
+    # "least_squares" (the default): P minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 with the
+    # correction's own gradient (renormalised off the free-surface layer), i.e. the divergence form
+    # with the consistent pair D = -G^T: hydrostatic_2d bottom P[n+1] 0.9858 +- 0.67% (l0 = 0.02) and
+    # 0.9927 +- 0.41% (l0 = 0.01) of rho g H over 0.4-1 s, as P* (0.9854, 0.9949).
+    # "divergence": -tau lap P = rho0 div V' (the seed's eqs 31-32 applied at U[n+1], eq 18
+    # Laplacian, eq 19 divergence): 0.83-0.85 rho g H, biased low (V' = 0 on the walls, and the
+    # Laplacian is not the divergence of the correction's gradient). Measured in exp-realp.
+    real_pressure_form: Literal["divergence", "least_squares"] = "least_squares"
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
     preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg"] = "mic"  # see docs/performance.md

@@ -174,22 +174,29 @@ class MPSSimulation(ParticleSimulation):
         P[n+1] makes (V[n+1] - V[n])/tau = nu lap V[n] - (1/rho0) grad_{U[n+1]} P[n+1] + g hold,
         i.e. grad_{U[n+1]} P[n+1] = -(rho0/tau) V'. Taking the divergence at U[n+1] as the seed
         does for P* (eqs 31-32): -tau lap P[n+1] = rho0 div V', with P[n+1] = 0 on the free surface
-        of U[n+1]; the same Laplacian model (eq 18) and matrix as eq 41.
+        of U[n+1]; the same Laplacian model (eq 18) and matrix as eq 41 (``real_pressure_form =
+        "divergence"``), or the least-squares form (``real_pressure_least_squares``, the default).
+        ``x0``: P*, the starting guess (and the least-squares anchor).
         """
         ptr, idx = self._neighbors(pos)
         t = _time.perf_counter()
         n_new = op.number_density(pos, ptr, idx, self.re_n, self.period)
-        div = self.divergence(pos, dv)
         self.timers["operators"] += _time.perf_counter() - t
         if self.case.solver.real_pressure_form == "least_squares":
             return self.real_pressure_least_squares(pos, dv, dt, n_new, x0)
+        t = _time.perf_counter()
+        div = self.divergence(pos, dv)
+        self.timers["operators"] += _time.perf_counter() - t
         # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
         return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
 
     def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref):
         """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
-        U[n+1] (seed section 26, grad_{U[n+1]} P[n+1] = -(rho0/tau) V'), P = 0 on the free surface of
-        U[n+1]. <grad P> is the matrix G of the velocity correction's model (``gradient_matrix``), so
+        U[n+1], P = 0 on the free surface of U[n+1]: the least-squares solution of the seed's
+        modified time-difference N-S equation (section 25, after eq 42; section 26) less eq 42,
+        grad_{U[n+1]} P[n+1] = grad_{U*} P* = -(rho0/tau) V'. Its normal equations are the
+        divergence form -G^T G P = -G^T b with the divergence D = -G^T consistent with the gradient.
+        <grad P> is the matrix G of the velocity correction's model (``gradient_matrix``), so
         a pressure that the correction reproduces exactly (a linear one with the renormalised
         model) is recovered exactly. Solved as the normal equations
         (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by preconditioned CG from ``p_ref``
@@ -211,9 +218,9 @@ class MPSSimulation(ParticleSimulation):
         rows = np.repeat(np.arange(m), np.diff(N.indptr))
         diag_pos = np.flatnonzero(N.indices == rows).astype(np.int64)
         rhs = G.T @ (target - G @ x_ref)
-        # the accuracy of a solve from zero to s.tolerance: relative to G^T b, not to the small rhs
         self.timers["real_pressure_assembly"] = self.timers.get("real_pressure_assembly", 0.0) + _time.perf_counter() - t
         t = _time.perf_counter()
+        # the accuracy of a solve from zero to REAL_PRESSURE_TOLERANCE: relative to G^T b, not to the small rhs
         rtol = min(0.5, REAL_PRESSURE_TOLERANCE * np.linalg.norm(G.T @ target) / max(np.linalg.norm(rhs), 1e-300))
         y, it, res = solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations, REAL_PRESSURE_PRECONDITIONER)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
