@@ -176,7 +176,9 @@ class Solver(_Section):
     # 0.9927 +- 0.41% (l0 = 0.01) of rho g H over 0.4-1 s, as P* (0.9854, 0.9949).
     # "divergence": -tau lap P = rho0 div V' (the seed's eqs 31-32 applied at U[n+1], eq 18
     # Laplacian, eq 19 divergence): 0.83-0.85 rho g H, biased low (V' = 0 on the walls, and the
-    # Laplacian is not the divergence of the correction's gradient). Measured in exp-realp.
+    # Laplacian is not the divergence of the correction's gradient). Neither is fit for impacts yet:
+    # Lobovsky P1 (experiment 3.04 peak, 0.707 plateau; P* 6.67, 0.618) least squares 79.7, 1.306,
+    # noise 94%; divergence 1.69, 0.269, noise 71%. Measured in exp-realp; real_pressure stays off.
     real_pressure_form: Literal["divergence", "least_squares"] = "least_squares"
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
