@@ -31,6 +31,7 @@ def weight_r2(r2, re):
 
 
 CHUNKS = 256  # blocks of particles per parallel loop (enough to balance 16 threads)
+SPREAD = 101  # odd: c -> SPREAD c mod CHUNKS is a permutation of the blocks
 
 
 @nb.njit(cache=True, inline="always")
@@ -39,6 +40,17 @@ def chunk_count(n):
     allocated once per block instead of once per particle (a heap allocation costs about
     as much as a particle's whole neighbour loop)."""
     return max(1, min(n, CHUNKS))
+
+
+@nb.njit(cache=True, inline="always")
+def chunk_range(c, n, nc):
+    """Particles lo..hi-1 of the c-th iteration of a chunked parallel loop: block
+    (SPREAD c) mod nc, so that each thread's contiguous run of iterations takes blocks spread
+    over the whole particle range. The fluid is numbered first, and a kernel over the fluid
+    alone would otherwise give all its work to the first thread (dam_break_3d: 31 k fluid among
+    111 k particles)."""
+    b = (c * SPREAD) % nc if nc == CHUNKS else c
+    return b * n // nc, (b + 1) * n // nc
 
 
 @nb.njit(cache=True, inline="always")
@@ -147,24 +159,27 @@ def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
     n, dim = pos.shape
     k = phi.shape[1]
     out = np.zeros((n, k))
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
+            if not dst[i]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
-            w = weight_r2(r2, re)
-            if w == 0.0:
-                continue
-            for c in range(k):
-                out[i, c] += (phi[j, c] - phi[i, c]) * w
-        for c in range(k):
-            out[i, c] *= coef
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = 0.0
+                for a in range(dim):
+                    d = min_image(pos[j, a] - pos[i, a], period[a])
+                    r2 += d * d
+                w = weight_r2(r2, re)
+                if w == 0.0:
+                    continue
+                for m in range(k):
+                    out[i, m] += (phi[j, m] - phi[i, m]) * w
+            for m in range(k):
+                out[i, m] *= coef
     return out
 
 
@@ -182,7 +197,8 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
     for c in nb.prange(nc):
         d = np.empty(dim)  # scratch, one per block of particles
         g = np.empty(dim)
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not dst[i]:
                 continue
             ref = phi[i]
@@ -236,7 +252,8 @@ def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         e = np.empty(dim)
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not moving[i]:
                 continue
             for q in range(ptr[i], ptr[i + 1]):
@@ -298,7 +315,8 @@ def neighbor_offset(pos, ptr, idx, re, src, dst, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         s = np.empty(dim)
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not dst[i]:
                 continue
             s[:] = 0.0
@@ -326,24 +344,27 @@ def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
     <div u>_i = (d/n0) sum_j (u_j - u_i) . r_ij / |r_ij|^2 w(r_ij); ``coef`` = d/n0."""
     n, dim = pos.shape
     out = np.zeros(n)
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
-        s = 0.0
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
+            if not dst[i]:
                 continue
-            r2 = 0.0
-            dot = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
-                dot += (u[j, a] - u[i, a]) * d
-            w = weight_r2(r2, re)
-            if w > 0.0:
-                s += dot * w / r2
-        out[i] = coef * s
+            s = 0.0
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                r2 = 0.0
+                dot = 0.0
+                for a in range(dim):
+                    d = min_image(pos[j, a] - pos[i, a], period[a])
+                    r2 += d * d
+                    dot += (u[j, a] - u[i, a]) * d
+                w = weight_r2(r2, re)
+                if w > 0.0:
+                    s += dot * w / r2
+            out[i] = coef * s
     return out
 
 
@@ -510,7 +531,8 @@ def number_density_gradient(pos, ptr, idx, re, src, dst, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         d = np.empty(dim)
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not dst[i]:
                 continue
             for q in range(ptr[i], ptr[i + 1]):
@@ -541,7 +563,8 @@ def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
         b = np.empty((dim, dim))
         d0 = np.empty(dim)
         d1 = np.empty(dim)
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not dst[i]:
                 continue
             a[:] = 0.0
@@ -595,7 +618,8 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
         d = np.empty(dim)
         g = np.empty(dim)
         m = np.empty((dim, dim))
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not dst[i]:
                 continue
             g[:] = 0.0
@@ -625,23 +649,26 @@ def near_mask(pos, ptr, idx, re, marked, dst, period):
     free-surface layer: the surface particles and the particles next to them)."""
     n, dim = pos.shape
     out = np.zeros(n, np.bool_)
-    for i in nb.prange(n):
-        if not dst[i]:
-            continue
-        if marked[i]:
-            out[i] = True
-            continue
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not marked[j]:
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
+            if not dst[i]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                dd = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += dd * dd
-            if r2 < re * re:
+            if marked[i]:
                 out[i] = True
-                break
+                continue
+            for q in range(ptr[i], ptr[i + 1]):
+                j = idx[q]
+                if not marked[j]:
+                    continue
+                r2 = 0.0
+                for a in range(dim):
+                    dd = min_image(pos[j, a] - pos[i, a], period[a])
+                    r2 += dd * dd
+                if r2 < re * re:
+                    out[i] = True
+                    break
     return out
 
 
@@ -659,7 +686,8 @@ def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period, s
     nc = chunk_count(n)
     for c in nb.prange(nc):
         e = np.empty(dim)
-        for i in range(c * n // nc, (c + 1) * n // nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
             if not moving[i]:
                 continue
             for q in range(ptr[i], ptr[i + 1]):
