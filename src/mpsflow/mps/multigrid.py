@@ -24,6 +24,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from ..neighbors import _bin
+
 CELL = 2.0  # level-1 cell width in l0
 COARSE_SIZE = 200
 OMEGA_FINE = 1.9  # over-correction factor of the coarse-grid correction on the finest level
@@ -153,17 +155,7 @@ def _galerkin(indptr, indices, data, agg, nc):
     """A_c = P^T A P for the piecewise-constant P of ``agg``: (A_c)_IJ = sum_{i in I, j in J} A_ij.
     Returns the coarse CSR (indptr, indices (int32), data)."""
     m = indptr.shape[0] - 1
-    # members of each aggregate (counting sort, stable)
-    start = np.zeros(nc + 1, np.int64)
-    for i in range(m):
-        start[agg[i] + 1] += 1
-    for c in range(nc):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    members = np.empty(m, np.int64)
-    for i in range(m):
-        members[fill[agg[i]]] = i
-        fill[agg[i]] += 1
+    members, start = _bin(agg, nc)  # members of each aggregate (the neighbour search's counting sort)
     cap = indptr[m]
     cptr = np.empty(nc + 1, np.int64)
     cidx = np.empty(cap, np.int32)

@@ -54,35 +54,43 @@ def chunk_range(c, n, nc):
 
 
 @nb.njit(cache=True, inline="always")
-def solve_small_spd(m, g, det_min, out, i):
-    """out[i] = m^-1 g for the symmetric dim x dim (2 or 3) matrix m by its adjugate, if
-    det m > det_min; otherwise out[i] = g. Returns whether m was inverted."""
-    dim = g.shape[0]
-    if dim == 2:
+def inverse_small(m, det_min, inv):
+    """inv = m^-1 for the dim x dim (2 or 3) matrix m, by its adjugate, if det m > det_min;
+    returns whether it was inverted (inv untouched otherwise)."""
+    if m.shape[0] == 2:
         det = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
         if not det > det_min:
-            out[i, 0] = g[0]
-            out[i, 1] = g[1]
             return False
-        out[i, 0] = (m[1, 1] * g[0] - m[0, 1] * g[1]) / det
-        out[i, 1] = (m[0, 0] * g[1] - m[1, 0] * g[0]) / det
+        inv[0, 0] = m[1, 1] / det
+        inv[0, 1] = -m[0, 1] / det
+        inv[1, 0] = -m[1, 0] / det
+        inv[1, 1] = m[0, 0] / det
         return True
     c00 = m[1, 1] * m[2, 2] - m[1, 2] * m[2, 1]
     c01 = m[1, 2] * m[2, 0] - m[1, 0] * m[2, 2]
     c02 = m[1, 0] * m[2, 1] - m[1, 1] * m[2, 0]
     det = m[0, 0] * c00 + m[0, 1] * c01 + m[0, 2] * c02
     if not det > det_min:
-        for a in range(dim):
-            out[i, a] = g[a]
         return False
-    c11 = m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]
-    c12 = m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]
-    c22 = m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]
-    # m symmetric: adj(m) is symmetric with the cofactors c_ab
-    out[i, 0] = (c00 * g[0] + c01 * g[1] + c02 * g[2]) / det
-    out[i, 1] = (c01 * g[0] + c11 * g[1] + c12 * g[2]) / det
-    out[i, 2] = (c02 * g[0] + c12 * g[1] + c22 * g[2]) / det
+    inv[0, 0] = c00 / det
+    inv[1, 0] = c01 / det
+    inv[2, 0] = c02 / det
+    inv[0, 1] = (m[0, 2] * m[2, 1] - m[0, 1] * m[2, 2]) / det
+    inv[1, 1] = (m[0, 0] * m[2, 2] - m[0, 2] * m[2, 0]) / det
+    inv[2, 1] = (m[0, 1] * m[2, 0] - m[0, 0] * m[2, 1]) / det
+    inv[0, 2] = (m[0, 1] * m[1, 2] - m[0, 2] * m[1, 1]) / det
+    inv[1, 2] = (m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]) / det
+    inv[2, 2] = (m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]) / det
     return True
+
+
+@nb.njit(cache=True, inline="always")
+def add_moment(m, d, w, r2, coef):
+    """m += coef w d (x) d / |d|^2: one neighbour's term of the moment matrix
+    (d/n0) sum_j w_ij r_ij (x) r_ij / |r_ij|^2 whose inverse renormalises eq 19."""
+    for a in range(d.shape[0]):
+        for b in range(d.shape[0]):
+            m[a, b] += coef * w * d[a] * d[b] / r2
 
 
 @nb.njit(cache=True, inline="always")
@@ -383,6 +391,7 @@ def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
         d = np.empty(dim)
         t = np.zeros((dim, dim))
         m = np.zeros((dim, dim))
+        L = np.empty((dim, dim))
         for q in range(ptr[i], ptr[i + 1]):
             j = idx[q]
             if not src[j]:
@@ -394,14 +403,15 @@ def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
             for a in range(dim):
                 for b in range(dim):
                     t[a, b] += coef * d[a] * (u[j, b] - u[i, b]) * w / r2
-                    m[a, b] += coef * w * d[a] * d[b] / r2
-        if np.linalg.det(m) > 1e-3:
-            c = np.linalg.solve(m, t)  # L T
-        else:
-            c = t
+            add_moment(m, d, w, r2, coef)
         s = 0.0
-        for a in range(dim):
-            s += c[a, a]
+        if inverse_small(m, 1e-3, L):  # trace(L T)
+            for a in range(dim):
+                for b in range(dim):
+                    s += L[a, b] * t[b, a]
+        else:
+            for a in range(dim):
+                s += t[a, a]
         out[i] = s
     return out
 
@@ -487,11 +497,8 @@ def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, 
                 w = weight(np.sqrt(r2), re)
                 if w == 0.0:
                     continue
-                for a in range(dim):
-                    for b in range(dim):
-                        m[a, b] += coef * w * d[a] * d[b] / r2
-            if np.linalg.det(m) > 1e-3:
-                lmat[:, :] = np.linalg.inv(m)
+                add_moment(m, d, w, r2, coef)
+            inverse_small(m, 1e-3, lmat)  # lmat stays I where m is near singular
         diag = np.zeros(dim)
         for q in range(ptr[i], ptr[i + 1]):
             j = idx[q]
@@ -618,6 +625,7 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
         d = np.empty(dim)
         g = np.empty(dim)
         m = np.empty((dim, dim))
+        L = np.empty((dim, dim))
         lo, hi = chunk_range(c, n, nc)
         for i in range(lo, hi):
             if not dst[i]:
@@ -635,11 +643,16 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
                 f = (phi[j] - phi[i]) * w / r2
                 for a in range(dim):
                     g[a] += f * d[a]
+                add_moment(m, d, w, r2, coef)
+            if inverse_small(m, 1e-3, L):
+                for a in range(dim):
+                    s = 0.0
                     for b in range(dim):
-                        m[a, b] += coef * w * d[a] * d[b] / r2
-            for a in range(dim):
-                g[a] *= coef
-            solve_small_spd(m, g, 1e-3, out, i)
+                        s += L[a, b] * g[b]
+                    out[i, a] = coef * s
+            else:
+                for a in range(dim):
+                    out[i, a] = coef * g[a]
     return out
 
 
