@@ -417,52 +417,6 @@ def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
 
 
 @nb.njit(cache=True)
-def gradient_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, period):
-    """The plain gradient model (eq 19, phi^_i = phi_i) as a sparse matrix over the unknowns:
-    <grad P>_i = sum_j G_ij P_j for the particles with rows_of[i] >= 0 (d rows each, starting at
-    d * rows_of[i]). Neighbours with unknown[j] < 0 hold P = 0 (free surface) and add only to
-    the diagonal term. Returns COO triplets (row, col, value)."""
-    n, dim = pos.shape
-    cap = 0
-    for i in range(n):
-        if rows_of[i] >= 0:
-            cap += (ptr[i + 1] - ptr[i] + 1) * dim
-    r_out = np.empty(cap, np.int64)
-    c_out = np.empty(cap, np.int64)
-    v_out = np.empty(cap)
-    k = 0
-    d = np.empty(dim)
-    for i in range(n):
-        ri = rows_of[i]
-        if ri < 0:
-            continue
-        diag = np.zeros(dim)
-        for q in range(ptr[i], ptr[i + 1]):
-            j = idx[q]
-            if not src[j]:
-                continue
-            r2 = separation(pos, i, j, period, d)
-            w = weight_r2(r2, re)
-            if w == 0.0:
-                continue
-            f = coef * w / r2
-            for a in range(dim):
-                diag[a] -= f * d[a]
-                if unknown[j] >= 0:
-                    r_out[k] = dim * ri + a
-                    c_out[k] = unknown[j]
-                    v_out[k] = f * d[a]
-                    k += 1
-        if unknown[i] >= 0:
-            for a in range(dim):
-                r_out[k] = dim * ri + a
-                c_out[k] = unknown[i]
-                v_out[k] = diag[a]
-                k += 1
-    return r_out[:k], c_out[:k], v_out[:k]
-
-
-@nb.njit(cache=True)
 def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, renorm, period):
     """The gradient of the velocity correction as a sparse matrix over the unknowns: the
     renormalised model (``gradient_renormalised``: L_i times eq 19 with phi^_i = phi_i) on the rows
