@@ -138,9 +138,10 @@ class Solver(_Section):
     # Tanaka & Masunaga (2010): a neighbour that stands a little off (a fluid row kept 1.2 l0 off a
     # wall) lowers n* by its weight but not the count, so submerged wall particles stay unknowns
     # "count_wall": the count criterion on the wall particles only (the fluid by n* alone)
-    # default "count_wall" since the fifth session: the n* test alone made wet wall particles P = 0
-    # whenever the fluid stood 0.1 l0 off the wall (tests/test_surface_detection.py)
-    surface_detection: Literal["number_density", "distribution", "count", "count_wall"] = "count_wall"
+    # "count_wall" fixes wet wall particles flagged P = 0 when the fluid stands 0.1 l0 off the wall
+    # (tests/test_surface_detection.py) but doubled the still-water noise over 1-2 s (hydrostatic
+    # l0 = 0.01: 1.23% against 0.58%), so the default stays "number_density" (fifth session)
+    surface_detection: Literal["number_density", "distribution", "count", "count_wall"] = "number_density"
     count_threshold: float = Field(default=0.85, gt=0, le=1.0)
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
