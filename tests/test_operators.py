@@ -25,7 +25,7 @@ def test_gradient_of_linear_field_is_exact(dim):
     phi = pos @ a + 7.0
     inner = np.all(np.abs(pos - pos.mean(0)) < (m / 2 - 3) * l0, axis=1)
     every = np.ones(len(pos), bool)
-    g = op.gradient(pos, phi, nl.ptr, nl.idx, re, dim / n0, every, inner, np.zeros(dim), False)
+    g = op.gradient(pos, phi, *nl.full, re, dim / n0, every, inner, np.zeros(dim), False)
     err = np.abs(g[inner] - a).max() / np.abs(a).max()
     assert inner.sum() > 5
     assert err < 1e-10
@@ -45,7 +45,7 @@ def test_laplacian_of_quadratic_field_is_exact(dim):
     exact = 2 * c.sum()
     inner = np.all(np.abs(pos - pos.mean(0)) < (m / 2 - 4) * l0, axis=1)
     every = np.ones(len(pos), bool)
-    lap = op.laplacian(pos, phi, nl.ptr, nl.idx, re, 2 * dim / (lam * n0), every, inner, np.zeros(dim))
+    lap = op.laplacian(pos, phi, *nl.full, re, 2 * dim / (lam * n0), every, inner, np.zeros(dim))
     assert inner.sum() > 1
     assert np.abs(lap[inner, 0] - exact).max() / abs(exact) < 1e-10
 
@@ -56,7 +56,7 @@ def test_number_density_of_full_lattice_is_n0():
     re = 2.1 * l0
     nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.3 * l0)
     nl.build(pos)
-    n = op.number_density(pos, nl.ptr, nl.idx, re, np.zeros(2))
+    n = op.number_density(pos, *nl.full, re, np.zeros(2))
     n0, _ = op.lattice_constants(2, re, l0)
     inner = np.all(np.abs(pos - pos.mean(0)) < 4 * l0, axis=1)
     np.testing.assert_allclose(n[inner], n0, rtol=1e-12)
@@ -78,7 +78,7 @@ def test_neighbor_list_matches_brute_force_and_periodic_images():
         assert got == want
 
 
-def test_short_list_is_the_full_list_cut_at_its_radius_in_the_same_order():
+def test_short_list_is_the_prefix_of_each_row_within_its_radius():
     rng = np.random.default_rng(2)
     pos = rng.random((400, 2))
     nl = NeighborList([0, 0], [1, 1], 0.1, 0.02, period=[1.0, 0.0], short_cutoff=0.06)
@@ -86,11 +86,14 @@ def test_short_list_is_the_full_list_cut_at_its_radius_in_the_same_order():
     d = pos[None, :, :] - pos[:, None, :]
     d[..., 0] -= np.round(d[..., 0])
     r = np.sqrt((d**2).sum(-1))
+    ptr, send, idx = nl.short
+    assert nl.full[1].shape == send.shape
     for i in range(400):
-        full = nl.idx[nl.ptr[i]:nl.ptr[i + 1]]
-        want = full[r[i, full] < 0.08]  # short cutoff + skin
-        assert np.array_equal(nl.sidx[nl.sptr[i]:nl.sptr[i + 1]], want)
-    assert 0 < len(nl.sidx) < 0.6 * len(nl.idx)
+        near = set(np.flatnonzero((r[i] < 0.08) & (np.arange(400) != i)).tolist())  # short cutoff + skin
+        ring = set(np.flatnonzero((r[i] >= 0.08) & (r[i] < 0.12)).tolist())  # the rest of cutoff + skin
+        assert sorted(idx[ptr[i]:send[i]].tolist()) == sorted(near)
+        assert sorted(idx[send[i]:ptr[i + 1]].tolist()) == sorted(ring)
+    assert 0 < (send - ptr[:-1]).sum() < 0.6 * len(idx)
 
 
 def test_renormalised_gradient_is_exact_for_linear_fields_on_disordered_particles():
@@ -104,7 +107,7 @@ def test_renormalised_gradient_is_exact_for_linear_fields_on_disordered_particle
     a = np.array([3.0, -2.0])
     phi = pos @ a + 7.0
     every = np.ones(len(pos), bool)
-    g = op.gradient_renormalised(pos, phi, nl.ptr, nl.idx, re, 2 / n0, every, every, np.zeros(2))
+    g = op.gradient_renormalised(pos, phi, *nl.full, re, 2 / n0, every, every, np.zeros(2))
     assert np.abs(g - a).max() < 1e-9  # everywhere, edges and corners included
 
 
@@ -124,9 +127,9 @@ def test_renormalised_divergence_is_exact_for_linear_fields_on_disordered_partic
     a = np.array([[3.0, -2.0], [0.5, 4.0]])
     u = pos @ a.T + 1.0  # u_c = a[c, :] . r, div u = trace a = 7
     every = np.ones(len(pos), bool)
-    div = op.divergence_renormalised(pos, u, nl.ptr, nl.idx, re, coef, every, every, np.zeros(2))
+    div = op.divergence_renormalised(pos, u, *nl.full, re, coef, every, every, np.zeros(2))
     assert np.abs(div - np.trace(a)).max() < 1e-9
-    plain = op.divergence(pos, u, nl.ptr, nl.idx, re, coef, every, every, np.zeros(2))
+    plain = op.divergence(pos, u, *nl.full, re, coef, every, every, np.zeros(2))
     assert np.abs(plain - np.trace(a)).max() > 0.1  # eq 19's form is not (the reason for the option)
 
 
@@ -145,13 +148,13 @@ def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
     rows_of = np.arange(n, dtype=np.int64)
     renorm = np.arange(n) % 2 == 0
     every = np.ones(n, bool)
-    r, c, v = op.gradient_renormalised_matrix_coo(pos, nl.ptr, nl.idx, re, coef, rows_of, unknown, every, renorm,
+    r, c, v = op.gradient_renormalised_matrix_coo(pos, *nl.full, re, coef, rows_of, unknown, every, renorm,
                                                   np.zeros(2))
     gp = np.zeros(2 * n)
     np.add.at(gp, r, v * phi[~surface][c])
     gp = gp.reshape(n, 2)
-    want = op.gradient_renormalised(pos, phi, nl.ptr, nl.idx, re, coef, every, renorm, np.zeros(2))
-    want += op.gradient(pos, phi, nl.ptr, nl.idx, re, coef, every, ~renorm, np.zeros(2), False)
+    want = op.gradient_renormalised(pos, phi, *nl.full, re, coef, every, renorm, np.zeros(2))
+    want += op.gradient(pos, phi, *nl.full, re, coef, every, ~renorm, np.zeros(2), False)
     assert np.abs(gp - want).max() < 1e-9 * np.abs(want).max()
 
 
@@ -164,7 +167,7 @@ def test_dynamic_stabilization_restores_a_close_pair_and_conserves_momentum():
     nl = NeighborList(pos.min(0) - 2.1 * l0, pos.max(0) + 2.1 * l0, 2.1 * l0, 0.0)
     nl.build(pos)
     moving = np.ones(3, bool)
-    n = op.dynamic_stabilization(pos, vel, nl.ptr, nl.idx, 0.9 * l0, moving, ~moving, 1e-3, np.zeros(2))
+    n = op.dynamic_stabilization(pos, vel, *nl.full, 0.9 * l0, moving, ~moving, 1e-3, np.zeros(2))
     assert n == 2
     assert abs(np.linalg.norm(pos[1] - pos[0]) - 0.9 * l0) < 1e-15
     assert np.abs(vel.sum(0)).max() < 1e-12
@@ -217,10 +220,10 @@ def test_corrected_laplacian_is_exact_for_linear_fields_and_is_eq18_on_the_latti
         phi = np.c_[pos @ np.array([3.0, -2.0]) + 1.0, pos @ np.array([-1.0, 0.5])]
         if quad:
             phi[:, 0] += 40.0 * (pos ** 2).sum(1)  # lap = 160
-        grad = np.stack([op.gradient_renormalised(pos, np.ascontiguousarray(phi[:, m]), nl.ptr, nl.idx, re,
+        grad = np.stack([op.gradient_renormalised(pos, np.ascontiguousarray(phi[:, m]), *nl.full, re,
                                                   2 / n0, every, every, np.zeros(2)) for m in range(2)], 1)
-        lc = op.laplacian_corrected(pos, phi, grad, nl.ptr, nl.idx, re, every, every, np.zeros(2))
-        l18 = op.laplacian(pos, phi, nl.ptr, nl.idx, re, 4 / (lam * n0), every, every, np.zeros(2))
+        lc = op.laplacian_corrected(pos, phi, grad, *nl.full, re, every, every, np.zeros(2))
+        l18 = op.laplacian(pos, phi, *nl.full, re, 4 / (lam * n0), every, every, np.zeros(2))
         if quad:
             assert np.abs(lc[inner] - l18[inner]).max() < 1e-6 * 160
             assert np.abs(lc[inner, 0] - 160.0).max() < 1e-6 * 160

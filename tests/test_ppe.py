@@ -126,7 +126,7 @@ def test_floating_cluster_is_anchored_and_solvable():
     ptr = np.concatenate([[0], np.cumsum(nb.sum(1))]).astype(np.int64)
     idx = np.nonzero(nb)[1].astype(np.int64)
     coef = 1e-3
-    A, dp, anchored = ppe.assemble_ppe(pos, ptr, idx, re, unknown, surface, np.zeros(2), coef, 0.0, m)
+    A, dp, anchored = ppe.assemble_ppe(pos, ptr, ptr[1:], idx, re, unknown, surface, np.zeros(2), coef, 0.0, m)
     assert abs(A - A.T).max() == 0.0
     key = np.arange(m, dtype=float)
     assert ppe.anchor_floating_clusters(A, dp, anchored, key, coef * (re / l0 - 1.0)) == 1
@@ -220,7 +220,7 @@ def _small_system():
     nbr = (d2 < re * re) & ~np.eye(n, dtype=bool)
     ptr = np.concatenate([[0], np.cumsum(nbr.sum(1))]).astype(np.int64)
     idx = np.nonzero(nbr)[1].astype(np.int64)
-    A, dp, _ = ppe.assemble_ppe(pos, ptr, idx, re, unknown, surface, np.zeros(2), 1e-3, 1e-6, m)
+    A, dp, _ = ppe.assemble_ppe(pos, ptr, ptr[1:], idx, re, unknown, surface, np.zeros(2), 1e-3, 1e-6, m)
     return A, dp, pos[~surface], l0
 
 

@@ -25,7 +25,7 @@ def test_deformation_jacobian_is_exact_for_affine_motion():
         nl = NeighborList(pos.min(0) - 0.1, pos.max(0) + 0.1, 0.21, 0.0)
         nl.build(pos, active=np.ones(len(pos), bool))
         every = np.ones(len(pos), bool)
-        jac = op.deformation_jacobian(pos, new, nl.ptr, nl.idx, 0.21, every, every, np.zeros(dim))
+        jac = op.deformation_jacobian(pos, new, *nl.full, 0.21, every, every, np.zeros(dim))
         assert np.allclose(jac, np.linalg.det(A), rtol=0, atol=1e-12)
 
 
@@ -35,15 +35,15 @@ def test_number_density_gradient_is_the_derivative_of_the_number_density():
     nl = NeighborList(pos.min(0) - 0.1, pos.max(0) + 0.1, re, 0.0)
     nl.build(pos, active=np.ones(len(pos), bool))
     every = np.ones(len(pos), bool)
-    nd, g = op.number_density_with_gradient(pos, nl.ptr, nl.idx, re, every, every, np.zeros(2))
-    assert np.array_equal(nd, op.number_density(pos, nl.ptr, nl.idx, re, np.zeros(2)))
+    nd, g = op.number_density_with_gradient(pos, *nl.full, re, every, every, np.zeros(2))
+    assert np.array_equal(nd, op.number_density(pos, *nl.full, re, np.zeros(2)))
     i, h = 40, 1e-7
     for a in range(2):
         p1, p2 = pos.copy(), pos.copy()
         p1[i, a] += h
         p2[i, a] -= h
-        n1 = op.number_density(p1, nl.ptr, nl.idx, re, np.zeros(2))[i]
-        n2 = op.number_density(p2, nl.ptr, nl.idx, re, np.zeros(2))[i]
+        n1 = op.number_density(p1, *nl.full, re, np.zeros(2))[i]
+        n2 = op.number_density(p2, *nl.full, re, np.zeros(2))[i]
         assert math.isclose(g[i, a], (n1 - n2) / (2 * h), rel_tol=1e-5, abs_tol=1e-5)
 
 

@@ -20,7 +20,7 @@ def _flags(criterion, lift):
     pos = sim.pos.copy()
     pos[sim.fluid, 1] += lift * sim.l0  # the whole fluid lifted off the bottom by lift l0
     sim.nlist.update(pos)
-    n = op.number_density(pos, sim.nlist.ptr, sim.nlist.idx, sim.re_n, sim.period)
+    n = op.number_density(pos, *sim.nlist.full, sim.re_n, sim.period)
     surface = sim.detect_surface(pos, n)
     x, y = pos[:, 0], pos[:, 1]
     lo, hi = case.tank.min[0], case.tank.max[0]

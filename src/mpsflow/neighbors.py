@@ -59,39 +59,40 @@ def _bin(cid, ncells):
 
 @nb.njit(cache=True, parallel=True)
 def _pack_rows(rows, cnt, active, short):
-    """CSR lists (ptr, idx) of the fixed-capacity rows ``rows[i, :cnt[i]]``, and with ``short``
-    (sptr, sidx) of the entries marked -1 - j by the search (the short list, in the same
-    order); rows of particles that are not ``active`` are left empty. int32 indices. Without
-    ``short`` sptr, sidx are ptr, idx."""
+    """CSR list (ptr, idx) of the fixed-capacity rows ``rows[i, :cnt[i]]``, int32 indices; rows
+    of particles that are not ``active`` are left empty. With ``short`` each row holds first the
+    entries marked -1 - j by the search (the short list), then the others, each part in the
+    search's order, and ``send[i]`` ends row i's short part; without it ``send`` is ptr[1:]."""
     n = cnt.shape[0]
-    scnt = np.zeros(n, np.int64)
-    if short:
-        for i in nb.prange(n):
-            if active[i]:
-                c = 0
-                for q in range(cnt[i]):
-                    c += rows[i, q] < 0
-                scnt[i] = c
     ptr = np.zeros(n + 1, np.int64)
-    sptr = np.zeros(n + 1, np.int64)
     for i in range(n):
         ptr[i + 1] = ptr[i] + (cnt[i] if active[i] else 0)
-        sptr[i + 1] = sptr[i] + scnt[i]
     idx = np.empty(ptr[n], np.int32)
-    sidx = np.empty(sptr[n] if short else 0, np.int32)
+    if not short:
+        for i in nb.prange(n):
+            p0 = ptr[i]
+            for q in range(ptr[i + 1] - p0):
+                idx[p0 + q] = rows[i, q]
+        return ptr, idx, ptr[1:]
+    send = np.empty(n, np.int64)
     for i in nb.prange(n):
         p0 = ptr[i]
-        s0 = sptr[i]
-        for q in range(ptr[i + 1] - p0):
+        m = ptr[i + 1] - p0
+        s = 0
+        for q in range(m):
+            s += rows[i, q] < 0
+        a = p0
+        b = p0 + s
+        for q in range(m):
             j = rows[i, q]
             if j < 0:
-                j = -1 - j
-                sidx[s0] = j
-                s0 += 1
-            idx[p0 + q] = j
-    if not short:
-        return ptr, idx, ptr, idx
-    return ptr, idx, sptr, sidx
+                idx[a] = -1 - j
+                a += 1
+            else:
+                idx[b] = j
+                b += 1
+        send[i] = p0 + s
+    return ptr, idx, send
 
 
 class NeighborList:
@@ -105,11 +106,12 @@ class NeighborList:
     fewer candidates than 3^dim cells of the full width. With at least 5 cells per
     periodic axis the stencil cells are distinct. ``build(pos, active)`` makes lists
     only for the ``active`` particles (others still appear as neighbours).
-    With ``short_cutoff`` (< cutoff) a second list ``sidx[sptr[i]:sptr[i+1]]`` holds the
-    neighbours closer than ``short_cutoff + skin``, in the same order: kernels of a shorter
-    radius (MPS: number density and gradient at 2.1 l0 against the Laplacian's 3.1 l0) scan
-    it and test 40% of the candidates, with the same sums term for term. Otherwise
-    ``sptr, sidx`` are ``ptr, idx``.
+    ``full`` = (ptr, end, idx) with ``end = ptr[1:]``: the kernels' form (neighbours of i are
+    ``idx[ptr[i]:end[i]]``). With ``short_cutoff`` (< cutoff) each row lists first the
+    neighbours closer than ``short_cutoff + skin`` and ``short`` = (ptr, send, idx) is that
+    prefix: kernels of a shorter radius (MPS: number density and gradient at 2.1 l0 against the
+    Laplacian's 3.1 l0) scan it and test 55% of the candidates, and it costs 8 bytes a particle
+    instead of a second list (75 bytes a particle in 2D). Otherwise ``short`` is ``full``.
     """
 
     def __init__(self, lo, hi, cutoff: float, skin: float = 0.0, period=None, short_cutoff: float | None = None):
@@ -130,7 +132,7 @@ class NeighborList:
         self.inv_cell = self.ncell / span
         self.ptr = np.zeros(1, np.int64)
         self.idx = np.zeros(0, np.int32)
-        self.sptr, self.sidx = self.ptr, self.idx
+        self.send = self.ptr[1:]
         self._ref = None
         self.builds = 0
         self._full = np.zeros(0, np.bool_)
@@ -156,8 +158,9 @@ class NeighborList:
         # memory: the old lists are let go before the search's buffer is made, and the buffer lives
         # only for the build (kept between builds it held 200 (2D) to 1 100 (3D) bytes a particle
         # through the pressure solve, the step's peak; docs/performance.md, sixth session)
-        self.ptr = self.sptr = np.zeros(1, np.int64)
-        self.idx = self.sidx = np.zeros(0, np.int32)
+        self.ptr = np.zeros(1, np.int64)
+        self.idx = np.zeros(0, np.int32)
+        self.send = self.ptr[1:]
         rows = np.empty((n, self._cap), np.int32)
         while True:
             _fill_rows(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, self._full,
@@ -167,12 +170,22 @@ class NeighborList:
                 break
             self._cap = most + most // 8 + 4  # grow and fill again
             rows = np.empty((n, self._cap), np.int32)
-        self.ptr, self.idx, self.sptr, self.sidx = _pack_rows(rows, self._cnt, self.active, r2s >= 0.0)
+        self.ptr, self.idx, self.send = _pack_rows(rows, self._cnt, self.active, r2s >= 0.0)
         if self._ref is not None and self._ref.shape == pos.shape:
             np.copyto(self._ref, pos)
         else:
             self._ref = pos.copy()
         self.builds += 1
+
+    @property
+    def full(self):
+        """(ptr, end, idx): every neighbour within cutoff + skin."""
+        return self.ptr, self.ptr[1:], self.idx
+
+    @property
+    def short(self):
+        """(ptr, send, idx): the neighbours within short_cutoff + skin (``full`` without one)."""
+        return self.ptr, self.send, self.idx
 
     def update(self, pos: np.ndarray) -> bool:
         """Rebuild if some particle moved more than skin/2 since the last build; True if rebuilt."""

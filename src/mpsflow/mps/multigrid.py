@@ -59,7 +59,7 @@ def _aggregate_coords(coords, ratio):
         for a in range(dim):
             k = k * (hi[a] - lo[a] + 1) + coords[i, a] // ratio - lo[a]
         key[i] = k
-    agg = np.empty(n, np.int64)
+    agg = np.empty(n, np.int32)
     nc = 0
     if span <= 8 * n + 1024:
         slot = np.full(span, -1, np.int64)
@@ -93,7 +93,7 @@ def _aggregate_coords(coords, ratio):
                 relabel[run[i]] = nc
                 nc += 1
             agg[i] = relabel[run[i]]
-    cc = np.empty((nc, dim), np.int64)
+    cc = np.empty((nc, dim), np.int32)
     for i in range(n):
         for a in range(dim):
             cc[agg[i], a] = coords[i, a] // ratio
@@ -107,7 +107,7 @@ def _greedy_aggregate(indptr, indices, data, theta):
     aggregate with them; pass 2: the rest join the aggregate of their strongest aggregated
     neighbour (or seed their own). Returns (agg, count)."""
     m = indptr.shape[0] - 1
-    agg = np.full(m, -1, np.int64)
+    agg = np.full(m, -1, np.int32)
     thr = np.empty(m)
     for i in range(m):
         mx = 0.0
@@ -153,17 +153,28 @@ def _greedy_aggregate(indptr, indices, data, theta):
 @nb.njit(cache=True)
 def _galerkin(indptr, indices, data, agg, nc):
     """A_c = P^T A P for the piecewise-constant P of ``agg``: (A_c)_IJ = sum_{i in I, j in J} A_ij.
-    Returns the coarse CSR (indptr, indices (int32), data)."""
-    m = indptr.shape[0] - 1
+    Returns the coarse CSR (indptr, indices (int32), data). A first pass counts each coarse row's
+    entries, so the coarse arrays are made at their size (a buffer of the fine level's size was
+    the largest transient of a 2D step: 370 bytes a particle)."""
     members, start = _bin(agg, nc)  # members of each aggregate (the neighbour search's counting sort)
-    cap = indptr[m]
-    cptr = np.empty(nc + 1, np.int64)
-    cidx = np.empty(cap, np.int32)
-    cval = np.empty(cap)
     mark = np.full(nc, -1, np.int64)
+    cptr = np.empty(nc + 1, np.int64)
     k = 0
     for c in range(nc):
         cptr[c] = k
+        for q in range(start[c], start[c + 1]):
+            i = members[q]
+            for p in range(indptr[i], indptr[i + 1]):
+                J = agg[indices[p]]
+                if mark[J] != c:
+                    mark[J] = c
+                    k += 1
+    cptr[nc] = k
+    cidx = np.empty(k, np.int32)
+    cval = np.empty(k)
+    mark[:] = -1
+    k = 0
+    for c in range(nc):
         row0 = k
         for q in range(start[c], start[c + 1]):
             i = members[q]
@@ -177,8 +188,7 @@ def _galerkin(indptr, indices, data, agg, nc):
                     cidx[k] = J
                     cval[k] = data[p]
                     k += 1
-    cptr[nc] = k
-    return cptr, cidx[:k].copy(), cval[:k].copy()
+    return cptr, cidx, cval
 
 
 @nb.njit(cache=True)
@@ -191,7 +201,7 @@ def _cell_coords(pos, h):
     for i in range(n):
         for a in range(dim):
             lo[a] = min(lo[a], pos[i, a])
-    c = np.empty((n, dim), np.int64)
+    c = np.empty((n, dim), np.int32)
     inv = 1.0 / h
     for i in range(n):
         for a in range(dim):
@@ -292,7 +302,7 @@ class Hierarchy:
             r0, r1, e0, e1 = self.ro[l], self.ro[l + 1], self.no[l - 1], self.no[l]
             _split_rows(ptrs[l], idxs[l], vals[l], e0, self.ptr[r0 + l:r1 + l + 1], self.idx[e0:e1],
                         self.val[e0:e1], self.mid[r0:r1], self.dinv[r0:r1])
-        self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int64)
+        self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int32)
         self.chol = _dense_cholesky(ptrs[-1], idxs[-1], vals[-1])
 
     def pcg(self, A, b, x, rtol, maxiter, omega0=None, omega=None, gamma=None):

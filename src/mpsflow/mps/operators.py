@@ -1,8 +1,9 @@
 """MPS discrete operators, one formula per function (seed eqs 18, 19 and the weight function).
 
-All kernels loop over a CSR neighbour list (``ptr``, ``idx`` from
-:class:`mpsflow.neighbors.NeighborList`) and test the true distance against their
-own radius ``re``; ``period`` gives the periodic lengths (0 = open axis).
+All kernels loop over a neighbour list ``(ptr, end, idx)``: the neighbours of i are
+``idx[ptr[i]:end[i]]`` (``NeighborList.full`` or its prefix ``NeighborList.short``, from
+:class:`mpsflow.neighbors.NeighborList`), and test the true distance against their own radius
+``re``; ``period`` gives the periodic lengths (0 = open axis).
 ``src`` masks the particles that contribute, ``dst`` the particles computed.
 """
 from __future__ import annotations
@@ -122,13 +123,13 @@ def lattice_constants(dim: int, re: float, spacing: float = 1.0) -> tuple[float,
 
 
 @nb.njit(cache=True, parallel=True)
-def number_density(pos, ptr, idx, re, period):
+def number_density(pos, ptr, end, idx, re, period):
     """Particle number density n_i = sum_{j != i} w(|r_ij|) (all particle kinds)."""
     n, dim = pos.shape
     out = np.zeros(n)
     for i in nb.prange(n):
         s = 0.0
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             r2 = 0.0
             for a in range(dim):
@@ -140,13 +141,13 @@ def number_density(pos, ptr, idx, re, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def neighbor_count(pos, ptr, idx, re, period):
+def neighbor_count(pos, ptr, end, idx, re, period):
     """Number of particles (all kinds) within re of each particle, itself excluded."""
     n, dim = pos.shape
     out = np.zeros(n, np.int64)
     for i in nb.prange(n):
         c = 0
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             r2 = 0.0
             for a in range(dim):
@@ -159,7 +160,7 @@ def neighbor_count(pos, ptr, idx, re, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
+def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """Laplacian model, seed eq 18: <lap phi>_i = (2d / (lambda n0)) sum_j (phi_j - phi_i) w(r_ij).
 
     ``coef`` = 2d/(lambda n0); ``phi`` is (N, k) (k components); rows not in ``dst`` are 0.
@@ -173,7 +174,7 @@ def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
         for i in range(lo, hi):
             if not dst[i]:
                 continue
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -192,7 +193,7 @@ def laplacian(pos, phi, ptr, idx, re, coef, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def laplacian_corrected(pos, phi, grad, ptr, idx, re, src, dst, period):
+def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
     """Laplacian model with the first-moment correction and the local second moment (an opt-in
     replacement of seed eq 18 for the viscous term, ``solver.viscous_laplacian = "corrected"``):
 
@@ -216,7 +217,7 @@ def laplacian_corrected(pos, phi, grad, ptr, idx, re, src, dst, period):
             if not dst[i]:
                 continue
             mom = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -237,7 +238,7 @@ def laplacian_corrected(pos, phi, grad, ptr, idx, re, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
+def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
     """Gradient model, seed eq 19: <grad phi>_i = (d/n0) sum_j (phi_j - phi^_i) r_ij / |r_ij|^2 w(r_ij).
 
     ``coef`` = d/n0. With ``use_min`` phi^_i = min(phi_i, min_j phi_j) over the
@@ -256,7 +257,7 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
                 continue
             ref = phi[i]
             if use_min:
-                for q in range(ptr[i], ptr[i + 1]):
+                for q in range(ptr[i], end[i]):
                     j = idx[q]
                     if not src[j] or phi[j] >= ref:
                         continue
@@ -267,7 +268,7 @@ def gradient(pos, phi, ptr, idx, re, coef, src, dst, period, use_min):
                     if r2 < re * re:
                         ref = phi[j]
             g[:] = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -294,7 +295,7 @@ def close_separation(pos, i, j, period, dist, e):
 
 
 @nb.njit(cache=True, parallel=True)
-def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
+def collide(pos, vel, ptr, end, idx, dist, restitution, moving, solid, dt, period):
     """Collision model: particles of ``moving`` closer than ``dist`` and approaching exchange
     momentum with restitution e: equal masses between moving particles, infinite mass for
     ``solid`` ones (walls do not move); positions move by dt times the velocity change. Jacobi-style (reads the old velocities), so the
@@ -309,7 +310,7 @@ def collide(pos, vel, ptr, idx, dist, restitution, moving, solid, dt, period):
         for i in range(lo, hi):
             if not moving[i]:
                 continue
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not (moving[j] or solid[j]):
                     continue
@@ -359,7 +360,7 @@ def weighted_average(points, pos, values, re, src, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def neighbor_offset(pos, ptr, idx, re, src, dst, period):
+def neighbor_offset(pos, ptr, end, idx, re, src, dst, period):
     """|sum_j (r_j - r_i)| over ``src`` neighbours within re: ~0 inside a full
     neighbourhood, large (several l0) where one side is missing (a free surface).
     Used by the distribution free-surface criterion (Khayyer et al. 2009; MPS-Basic)."""
@@ -373,7 +374,7 @@ def neighbor_offset(pos, ptr, idx, re, src, dst, period):
             if not dst[i]:
                 continue
             s[:] = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -392,7 +393,7 @@ def neighbor_offset(pos, ptr, idx, re, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
+def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
     """Divergence model (the inner product form of eq 19):
     <div u>_i = (d/n0) sum_j (u_j - u_i) . r_ij / |r_ij|^2 w(r_ij); ``coef`` = d/n0."""
     n, dim = pos.shape
@@ -404,7 +405,7 @@ def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
             if not dst[i]:
                 continue
             s = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -422,7 +423,7 @@ def divergence(pos, u, ptr, idx, re, coef, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
+def divergence_renormalised(pos, u, ptr, end, idx, re, coef, src, dst, period):
     """Renormalised divergence model, the trace of the renormalised velocity gradient:
     <div u>_i = tr(L_i T_i), T_i = (d/n0) sum_j r_ij (x) (u_j - u_i) w(r_ij) / |r_ij|^2, with the
     moment matrix inverse L_i of ``gradient_renormalised`` (exact for a linear u at any
@@ -437,7 +438,7 @@ def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
         t = np.zeros((dim, dim))
         m = np.zeros((dim, dim))
         L = np.empty((dim, dim))
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             if not src[j]:
                 continue
@@ -462,7 +463,7 @@ def divergence_renormalised(pos, u, ptr, idx, re, coef, src, dst, period):
 
 
 @nb.njit(cache=True)
-def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, src, renorm, period):
+def gradient_renormalised_matrix_coo(pos, ptr, end, idx, re, coef, rows_of, unknown, src, renorm, period):
     """The gradient of the velocity correction as a sparse matrix over the unknowns: the
     renormalised model (``gradient_renormalised``: L_i times eq 19 with phi^_i = phi_i) on the rows
     with ``renorm[i]``, the plain eq 19 on the others. <grad P>_i = sum_j G_ij P_j for the particles
@@ -472,7 +473,7 @@ def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, 
     cap = 0
     for i in range(n):
         if rows_of[i] >= 0:
-            cap += (ptr[i + 1] - ptr[i] + 1) * dim
+            cap += (end[i] - ptr[i] + 1) * dim
     r_out = np.empty(cap, np.int64)
     c_out = np.empty(cap, np.int64)
     v_out = np.empty(cap)
@@ -488,7 +489,7 @@ def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, 
                 lmat[a, b] = 1.0 if a == b else 0.0
         if renorm[i]:
             m = np.zeros((dim, dim))
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -499,7 +500,7 @@ def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, 
                 add_moment(m, d, w, r2, coef)
             inverse_small(m, 1e-3, lmat)  # lmat stays I where m is near singular
         diag = np.zeros(dim)
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             if not src[j]:
                 continue
@@ -528,7 +529,7 @@ def gradient_renormalised_matrix_coo(pos, ptr, idx, re, coef, rows_of, unknown, 
 
 
 @nb.njit(cache=True, parallel=True)
-def number_density_with_gradient(pos, ptr, idx, re, src, dst, period):
+def number_density_with_gradient(pos, ptr, end, idx, re, src, dst, period):
     """(n_i, grad_i n) on the ``dst`` particles, both over the ``src`` neighbours within re, in one
     pass: n_i = sum_j w(|r_ij|) (as :func:`number_density` with src = every particle, the same
     sum term for term) and grad_i n = sum_j re r_ij / |r_ij|^3, the exact gradient of n with
@@ -544,7 +545,7 @@ def number_density_with_gradient(pos, ptr, idx, re, src, dst, period):
             if not dst[i]:
                 continue
             s = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -562,7 +563,7 @@ def number_density_with_gradient(pos, ptr, idx, re, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
+def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
     """det F_i of the deformation gradient F = dU*/dU[n] (seed eq 28's d U*/d alpha taken over one
     step, since Rho[n] = rho0 by eq 22), from the MPS-weighted least-squares fit over the ``src``
     neighbours within re at U[n]: F = A B^-1 with A = sum_j w_ij dU*_ij (x) dU_ij and
@@ -582,7 +583,7 @@ def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
                 continue
             a[:] = 0.0
             b[:] = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -617,7 +618,7 @@ def deformation_jacobian(pos_old, pos_new, ptr, idx, re, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
+def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """First-order corrected (renormalised) gradient model:
     <grad phi>_i = L_i (d/n0) sum_j (phi_j - phi_i) r_ij / |r_ij|^2 w(r_ij),
     L_i = [(d/n0) sum_j w(r_ij) r_ij (x) r_ij / |r_ij|^2]^-1 over the ``src`` neighbours within re
@@ -638,7 +639,7 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
                 continue
             g[:] = 0.0
             m[:, :] = 0.0
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
                     continue
@@ -663,7 +664,7 @@ def gradient_renormalised(pos, phi, ptr, idx, re, coef, src, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def near_mask(pos, ptr, idx, re, marked, dst, period):
+def near_mask(pos, ptr, end, idx, re, marked, dst, period):
     """``dst`` particles that are ``marked`` or have a ``marked`` neighbour within re (e.g. the
     free-surface layer: the surface particles and the particles next to them)."""
     n, dim = pos.shape
@@ -677,7 +678,7 @@ def near_mask(pos, ptr, idx, re, marked, dst, period):
             if marked[i]:
                 out[i] = True
                 continue
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not marked[j]:
                     continue
@@ -692,7 +693,7 @@ def near_mask(pos, ptr, idx, re, marked, dst, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period, strength=1.0):
+def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0):
     """Dynamic stabilisation (DS, Tsuruta, Khayyer & Gotoh 2013, Comput. Fluids 82), pair-wise
     form: for each pair closer than ``dist`` the velocity change that restores the pair distance
     within one step, shared by mass, du_i = -sum_j m_j/(m_i + m_j) (dist - r_ij)/dt e_ij
@@ -709,7 +710,7 @@ def dynamic_stabilization(pos, vel, ptr, idx, dist, moving, solid, dt, period, s
         for i in range(lo, hi):
             if not moving[i]:
                 continue
-            for q in range(ptr[i], ptr[i + 1]):
+            for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not (moving[j] or solid[j]):
                     continue

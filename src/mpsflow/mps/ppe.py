@@ -23,7 +23,7 @@ from .operators import weight_r2
 
 
 @nb.njit(cache=True, parallel=True)
-def _row_counts(pos, ptr, idx, re, unknown, period):
+def _row_counts(pos, ptr, end, idx, re, unknown, period):
     """Entries of each unknown's row (its neighbours within re that are unknowns, and the
     diagonal) and how many of them lie left of the diagonal (smaller unknown number)."""
     n, dim = pos.shape
@@ -35,7 +35,7 @@ def _row_counts(pos, ptr, idx, re, unknown, period):
             continue
         c = 1
         lo = 0
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             uj = unknown[j]
             if uj < 0:
@@ -53,7 +53,7 @@ def _row_counts(pos, ptr, idx, re, unknown, period):
 
 
 @nb.njit(cache=True, parallel=True)
-def _fill(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, row_start, low, indices, data, diag_pos,
+def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, row_start, low, indices, data, diag_pos,
           anchored):
     """Rows of eq 41's matrix, each as [entries left of the diagonal, diagonal, entries right of
     it] (neighbour order within each part): the multigrid uses them so, without a copy."""
@@ -69,7 +69,7 @@ def _fill(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, row_sta
         ku = w0 + 1
         s = 0.0
         anch = False
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             uj = unknown[j]
             if uj < 0 and not dirichlet[j]:
@@ -99,7 +99,7 @@ def _fill(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, row_sta
 
 
 @nb.njit(cache=True, parallel=True)
-def neumann_wall_source(pos, ptr, idx, re, unknown, dirichlet, rows, period, coef, rho0_g):
+def neumann_wall_source(pos, ptr, end, idx, re, unknown, dirichlet, rows, period, coef, rho0_g):
     """Right side of a wall row that makes it the discrete Neumann condition dP/dn = rho0 g.n:
     coef sum_j w_ij rho0 g.(r_i - r_j) over the same neighbours as the row of eq 41's matrix
     (unknowns and free-surface particles), so that the row reads
@@ -111,7 +111,7 @@ def neumann_wall_source(pos, ptr, idx, re, unknown, dirichlet, rows, period, coe
         if not rows[i] or unknown[i] < 0:
             continue
         s = 0.0
-        for q in range(ptr[i], ptr[i + 1]):
+        for q in range(ptr[i], end[i]):
             j = idx[q]
             if unknown[j] < 0 and not dirichlet[j]:
                 continue
@@ -129,14 +129,14 @@ def neumann_wall_source(pos, ptr, idx, re, unknown, dirichlet, rows, period, coe
     return out
 
 
-def assemble_ppe(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, n_unknown):
+def assemble_ppe(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, n_unknown):
     """CSR matrix of eq 41's left side over the unknowns (in the order of ``unknown``).
 
     ``coef`` = tau^2 * 2d/(lambda n0); ``diag_add`` = alpha rho0 (compressibility).
     Returns (matrix, diag_pos, anchored): ``anchored[u]`` tells whether row u has a
     Dirichlet (free-surface) neighbour. Each row is stored as [columns < u, u, columns > u].
     """
-    cnt, low = _row_counts(pos, ptr, idx, re, unknown, period)
+    cnt, low = _row_counts(pos, ptr, end, idx, re, unknown, period)
     # unknowns are numbered in particle order, so row u's count is cnt at the u-th unknown particle
     sel = np.flatnonzero(unknown >= 0)
     low = low[sel]
@@ -147,7 +147,7 @@ def assemble_ppe(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, 
     data = np.empty(nnz)
     diag_pos = np.empty(n_unknown, np.int64)
     anchored = np.zeros(n_unknown, np.bool_)
-    _fill(pos, ptr, idx, re, unknown, dirichlet, period, coef, diag_add, indptr, low, indices, data, diag_pos,
+    _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, indptr, low, indices, data, diag_pos,
           anchored)
     A = sp.csr_matrix((data, indices, indptr), shape=(n_unknown, n_unknown))
     return A, diag_pos, anchored

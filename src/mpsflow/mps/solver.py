@@ -46,7 +46,7 @@ class MPSSimulation(ParticleSimulation):
         g = np.arange(-m, m + 1, dtype=float)
         r = np.sqrt((np.stack(np.meshgrid(*([g] * d), indexing="ij"), -1).reshape(-1, d) ** 2).sum(1))
         self.count0 = int(((r > 0) & (r < s.re_number_density)).sum())
-        self.number_density = op.number_density(self.pos, self.nlist.sptr, self.nlist.sidx, self.re_n, self.period)
+        self.number_density = op.number_density(self.pos, *self.nlist.short, self.re_n, self.period)
         self.free_surface = np.zeros(self.n, bool)
         self.pressure_temporal = np.zeros(self.n)
         self.pressure_elastic = np.zeros(self.n)  # P_e of the state form (= P without bulk viscosity)
@@ -62,42 +62,42 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         self.nlist.update(pos)
         self.timers["neighbors"] += _time.perf_counter() - t
-        return self.nlist.ptr, self.nlist.idx
+        return self.nlist.full
 
     def _near(self, pos=None):
         """The short list (within max(re_n, re_g) + skin), updated first if ``pos`` is given."""
         if pos is not None:
             self._neighbors(pos)
-        return self.nlist.sptr, self.nlist.sidx
+        return self.nlist.short
 
     def predict(self, dt):
         """Temporary velocity and position, eqs 23-24 (viscosity + gravity, explicit)."""
-        ptr, idx = self._neighbors(self.pos)
+        ptr, end, idx = self._neighbors(self.pos)
         t = _time.perf_counter()
         vel = self.vel.copy()
         pos = self.pos.copy()
         f = self.fluid
         acc = np.broadcast_to(self.gravity, vel.shape).copy()
         if self.nu > 0:
-            acc += self.nu * self.viscous_laplacian(ptr, idx)
+            acc += self.nu * self.viscous_laplacian(ptr, end, idx)
         vel[f] += dt * acc[f]
         pos[f] += dt * vel[f]
         self.timers["operators"] += _time.perf_counter() - t
         return pos, vel
 
-    def viscous_laplacian(self, ptr, idx):
+    def viscous_laplacian(self, ptr, end, idx):
         """<lap V[n]> at U[n] on the fluid particles (wall particles enter with their velocity):
         seed eq 18, or with ``solver.viscous_laplacian = "corrected"`` eq 18 less its response to
         the linear part of V (``laplacian_corrected``, the gradient renormalised at re_laplacian)."""
         src, f = self._carries_pressure, self.fluid
         if self.case.solver.viscous_laplacian == "mps":
-            return op.laplacian(self.pos, self.vel, ptr, idx, self.re_l, self.lap_coef, src, f, self.period)
+            return op.laplacian(self.pos, self.vel, ptr, end, idx, self.re_l, self.lap_coef, src, f, self.period)
         grad = np.empty((self.n, self.dim, self.dim))
         coef = self.dim / self.n0_l  # cancels in the renormalised gradient
         for a in range(self.dim):
-            grad[:, a, :] = op.gradient_renormalised(self.pos, np.ascontiguousarray(self.vel[:, a]), ptr, idx,
+            grad[:, a, :] = op.gradient_renormalised(self.pos, np.ascontiguousarray(self.vel[:, a]), ptr, end, idx,
                                                      self.re_l, coef, src, f, self.period)
-        return op.laplacian_corrected(self.pos, self.vel, grad, ptr, idx, self.re_l, src, f, self.period)
+        return op.laplacian_corrected(self.pos, self.vel, grad, ptr, end, idx, self.re_l, src, f, self.period)
 
     def pressure_equation(self, pos, vel, dt, n_star, x0):
         """Assemble and solve eq 41 at the temporary positions U*; returns P* (all particles)."""
@@ -119,16 +119,16 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_star)
         unknown_mask, unknown, m = self.number_unknowns(surface)
-        ptr, idx = self.nlist.ptr, self.nlist.idx
+        ptr, end, idx = self.nlist.full
         coef = dt * dt * self.lap_coef
-        A, diag_pos, anchored = assemble_ppe(pos, ptr, idx, self.re_l, unknown, surface, self.period,
+        A, diag_pos, anchored = assemble_ppe(pos, ptr, end, idx, self.re_l, unknown, surface, self.period,
                                              coef, self.compressibility(dt) * self.rho0, m)
         self.stats["floating_clusters"] += anchor_floating_clusters(
             A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
         if s.wall_pressure == "neumann":  # wall rows: dP/dn = rho0 g.n instead of the source
             rhs = rhs.copy()
             rows = self.wall & unknown_mask
-            rhs[rows] = neumann_wall_source(pos, ptr, idx, self.re_l, unknown, surface, rows, self.period, coef,
+            rhs[rows] = neumann_wall_source(pos, ptr, end, idx, self.re_l, unknown, surface, rows, self.period, coef,
                                             self.rho0 * self.gravity)[rows]
         b = rhs[unknown_mask]
         if not surface.any():  # closed or periodic box: the Neumann problem needs a zero-mean source
@@ -209,7 +209,7 @@ class MPSSimulation(ParticleSimulation):
             few = cnt < s.count_threshold * self.count0
             surface &= few if s.surface_detection == "count" else (few | self.fluid)
         if s.surface_detection == "distribution":
-            off = op.neighbor_offset(pos, self.nlist.ptr, self.nlist.idx, self.re_l, self._everyone, surface,
+            off = op.neighbor_offset(pos, *self.nlist.full, self.re_l, self._everyone, surface,
                                      self.period)
             surface &= off > s.distribution_threshold * self.l0
         return surface
@@ -266,9 +266,9 @@ class MPSSimulation(ParticleSimulation):
         "divergence"``), or the least-squares form (``real_pressure_least_squares``, the default).
         ``x0``: P*, the starting guess (and the least-squares anchor).
         """
-        ptr, idx = self._near(pos)
+        ptr, end, idx = self._near(pos)
         t = _time.perf_counter()
-        n_new = op.number_density(pos, ptr, idx, self.re_n, self.period)
+        n_new = op.number_density(pos, ptr, end, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
         if self.case.solver.real_pressure_form == "least_squares":
             return self.real_pressure_least_squares(pos, dv, dt, n_new, x0)
@@ -327,15 +327,15 @@ class MPSSimulation(ParticleSimulation):
         ``gradient = "renormalised_interior"``, plain eq 19 elsewhere (the P^ floor is not linear)."""
         import scipy.sparse as sp
 
-        ptr, idx = self._near()
+        ptr, end, idx = self._near()
         nf = int(self.fluid.sum())
         rows_of = np.full(self.n, -1, np.int64)
         rows_of[self.fluid] = np.arange(nf)
         if self.case.solver.gradient == "renormalised_interior":
-            renorm = self.fluid & ~op.near_mask(pos, ptr, idx, self.re_g, surface, self.fluid, self.period)
+            renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period)
         else:
             renorm = np.zeros(self.n, np.bool_)
-        r, c, v = op.gradient_renormalised_matrix_coo(pos, ptr, idx, self.re_g, self.grad_coef, rows_of, unknown,
+        r, c, v = op.gradient_renormalised_matrix_coo(pos, ptr, end, idx, self.re_g, self.grad_coef, rows_of, unknown,
                                                       self._carries_pressure, renorm, self.period)
         return sp.csr_matrix((v, (r, c)), shape=(self.dim * nf, m))
 
@@ -345,18 +345,18 @@ class MPSSimulation(ParticleSimulation):
         "renormalised_interior" (the default), the moment-matrix corrected eq 19 off the
         free-surface layer (``surface`` and its neighbours within re), the P^ floor in that layer."""
         t = _time.perf_counter()
-        ptr, idx = self._near()
+        ptr, end, idx = self._near()
         src, dst = self._carries_pressure, self.fluid
         if self.case.solver.gradient == "renormalised_interior":
             # renormalised away from the free surface; eq 19 with the P^ floor in the surface layer
             if surface is None:
                 surface = np.zeros(self.n, np.bool_)
-            layer = op.near_mask(pos, ptr, idx, self.re_g, surface, dst, self.period)
-            g = op.gradient_renormalised(pos, p, ptr, idx, self.re_g, self.grad_coef, src, dst & ~layer,
+            layer = op.near_mask(pos, ptr, end, idx, self.re_g, surface, dst, self.period)
+            g = op.gradient_renormalised(pos, p, ptr, end, idx, self.re_g, self.grad_coef, src, dst & ~layer,
                                          self.period)
-            g += op.gradient(pos, p, ptr, idx, self.re_g, self.grad_coef, src, dst & layer, self.period, True)
+            g += op.gradient(pos, p, ptr, end, idx, self.re_g, self.grad_coef, src, dst & layer, self.period, True)
         else:
-            g = op.gradient(pos, p, ptr, idx, self.re_g, self.grad_coef, src, dst, self.period, True)
+            g = op.gradient(pos, p, ptr, end, idx, self.re_g, self.grad_coef, src, dst, self.period, True)
         self.timers["operators"] += _time.perf_counter() - t
         return -(dt / self.rho0) * g
 
@@ -368,10 +368,10 @@ class MPSSimulation(ParticleSimulation):
         its new position, u_i + (dr_i . <grad>) u_i, the gradient being the renormalised form of
         the seed's eq 19 at the unshifted positions (``gradient_renormalised``; wall particles
         enter with their own velocity)."""
-        ptr, idx = self._near(pos)
+        ptr, end, idx = self._near(pos)
         t = _time.perf_counter()
         f = self.fluid
-        n_now, g = op.number_density_with_gradient(pos, ptr, idx, self.re_n, self._everyone, f, self.period)
+        n_now, g = op.number_density_with_gradient(pos, ptr, end, idx, self.re_n, self._everyone, f, self.period)
         dr = -(self.case.solver.shifting * self.l0 ** 2 / self.n0) * g
         surf = f & (n_now < self.beta * self.n0)
         if surf.any():
@@ -385,13 +385,13 @@ class MPSSimulation(ParticleSimulation):
         if self.case.solver.shifting_velocity == "taylor":
             src = self._carries_pressure
             for a in range(self.dim):
-                ga = op.gradient_renormalised(pos, np.ascontiguousarray(vel[:, a]), ptr, idx, self.re_g,
+                ga = op.gradient_renormalised(pos, np.ascontiguousarray(vel[:, a]), ptr, end, idx, self.re_g,
                                               self.grad_coef, src, f, self.period)
                 vel[f, a] += (dr[f] * ga[f]).sum(axis=1)
         pos[f] += dr[f]
         self.timers["operators"] += _time.perf_counter() - t
 
-    def stabilize(self, pos, vel, dt, ptr, idx):
+    def stabilize(self, pos, vel, dt, ptr, end, idx):
         """Dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013) of the pairs closer than
         ``dynamic_stabilization`` l0, in place. By default after the velocity correction (eq 25);
         with ``dynamic_stabilization_stage = "before_ppe"`` on V*, U* (after eq 24 and the
@@ -400,7 +400,7 @@ class MPSSimulation(ParticleSimulation):
         s = self.case.solver
         t = _time.perf_counter()
         self.stats["ds_pairs"] += int(op.dynamic_stabilization(
-            pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, self.fluid, self._carries_pressure | self.dummy, dt,
+            pos, vel, ptr, end, idx, s.dynamic_stabilization * self.l0, self.fluid, self._carries_pressure | self.dummy, dt,
             self.period, s.dynamic_stabilization_strength))
         self.timers["operators"] += _time.perf_counter() - t
 
@@ -408,19 +408,19 @@ class MPSSimulation(ParticleSimulation):
     def step(self, dt):
         s = self.case.solver
         pos, vel = self.predict(dt)
-        ptr, idx = self._near(pos)
+        ptr, end, idx = self._near(pos)
         t = _time.perf_counter()
         if s.collision_distance > 0:
-            self.stats["collisions"] += int(op.collide(pos, vel, ptr, idx, s.collision_distance * self.l0,
+            self.stats["collisions"] += int(op.collide(pos, vel, ptr, end, idx, s.collision_distance * self.l0,
                                                        s.restitution, self.fluid, self._carries_pressure | self.dummy,
                                                        dt, self.period))
         self.walls.apply(pos, vel, self.fluid)
-        ptr, idx = self._near(pos)
+        ptr, end, idx = self._near(pos)
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "before_ppe":
-            self.stabilize(pos, vel, dt, ptr, idx)
+            self.stabilize(pos, vel, dt, ptr, end, idx)
             self.walls.apply(pos, vel, self.fluid)
-            ptr, idx = self._near(pos)
-        n_star = op.number_density(pos, ptr, idx, self.re_n, self.period)
+            ptr, end, idx = self._near(pos)
+        n_star = op.number_density(pos, ptr, end, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
         p, surface = self.pressure_equation(pos, vel, dt, n_star, self.pressure)  # warm start: last P
         if s.compressibility_form == "state" and s.compressibility_start == "rest" and self.step_count == 0:
@@ -431,8 +431,8 @@ class MPSSimulation(ParticleSimulation):
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
-            ptr, idx = self._near(pos)
-            self.stabilize(pos, vel, dt, ptr, idx)
+            ptr, end, idx = self._near(pos)
+            self.stabilize(pos, vel, dt, ptr, end, idx)
         if s.shifting > 0:
             self.shift(pos, vel)
         self.walls.apply(pos, vel, f)
