@@ -279,8 +279,10 @@ class Hierarchy:
         # concatenated, row i of level l >= 1 spanning ptr[ro[l] + i] : ptr[ro[l] + i + 1]
         nr = int(self.ro[-1])
         # level l's row pointers are ptr[ro[l] + l : ro[l + 1] + l + 1] (each level its own end)
-        self.ptr = np.empty(nr + self.levels, np.int64)
-        self.mid = np.empty(nr, np.int64)
+        # int32 entry positions while they fit (10 bytes a particle at 2D 1.3 M)
+        pdt = np.int32 if max(self.nnz[0], sum(self.nnz[1:])) < 2**31 - 1 else np.int64
+        self.ptr = np.empty(nr + self.levels, pdt)
+        self.mid = np.empty(nr, pdt)
         self.dinv = np.empty(nr)
         m0 = self.sizes[0]
         a_ptr = np.ascontiguousarray(A.indptr, dtype=np.int64)
