@@ -159,6 +159,13 @@ class Solver(_Section):
     # pressure noise from 22% to 3-4% of rho g H and the mean error from 3% to < 1%, and moves the
     # dam-break front by < 0.3% (docs/pressure-study.md)
     shifting: float = Field(default=0.02, ge=0, le=1.0)
+    # shifting coefficient in the boundary layer: the fluid within re_laplacian of a wall, dummy or
+    # free-surface (n < beta n0) particle; None = ``shifting`` everywhere (the default). Lets the
+    # strong shifting that Taylor-Green needs without dynamic stabilisation (0.2: it has no wall
+    # and no surface) go with the default's 0.02 next to walls and surfaces, where 0.2 breaks still
+    # water (hydrostatic_2d l0 0.01, 1-2 s: +-41% with the mixed source, +-62% with the state form;
+    # only in the free-surface layer: still +-40%) (docs/pressure-study.md, seventh session)
+    shifting_near_boundary: float | None = Field(default=None, ge=0, le=1.0)
     # velocity of a shifted particle: "none" (it keeps its velocity, the default) or "taylor": the
     # velocity field at the shifted position, u_i + (dr_i . <grad>) u_i (first-order Taylor step,
     # Xu et al. 2009, Lind et al. 2012), with the renormalised gradient; without it shifting
@@ -181,6 +188,12 @@ class Solver(_Section):
     # lattice is unstable to rows sliding past each other (docs/pressure-study.md); this holds it.
     dynamic_stabilization: float = Field(default=0.99, ge=0, le=1.5)
     dynamic_stabilization_strength: float = Field(default=0.3, gt=0, le=1.0)
+    # where the stabilisation acts: None (the default) on every fluid particle; a distance d (in l0,
+    # at most 3, within the neighbour list) only on the fluid particles within d of a wall/dummy particle or of a
+    # free-surface particle (a pair with an interior particle then moves the layer particle alone).
+    # Taylor-Green (no wall, no surface) strains the lattice by 5% a step and DS at 0.99 l0 fires on
+    # 2.1-2.2 pairs per particle per step there, costing 25-45% of the velocity (sixth session)
+    dynamic_stabilization_layer: float | None = Field(default=None, gt=0, le=3.0)
     # where the stabilisation acts: "after_correction" (after eq 25, Tsuruta et al.) or
     # "before_ppe" (on V*, U*, so that eq 41's source includes its velocity)
     dynamic_stabilization_stage: Literal["after_correction", "before_ppe"] = "after_correction"

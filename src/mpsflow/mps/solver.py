@@ -372,8 +372,14 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         f = self.fluid
         n_now, g = op.number_density_with_gradient(pos, ptr, idx, self.re_n, self._everyone, f, self.period)
-        dr = -(self.case.solver.shifting * self.l0 ** 2 / self.n0) * g
+        s = self.case.solver
+        dr = -(s.shifting * self.l0 ** 2 / self.n0) * g
         surf = f & (n_now < self.beta * self.n0)
+        if s.shifting_near_boundary is not None:
+            # the boundary layer: the fluid within re_l of a wall, dummy or free-surface particle
+            layer = op.near_mask(pos, self.nlist.ptr, self.nlist.idx, self.re_l, surf | self.wall | self.dummy, f,
+                                 self.period)
+            dr[layer] = -(s.shifting_near_boundary * self.l0 ** 2 / self.n0) * g[layer]
         if surf.any():
             nrm = g[surf]
             nn = np.sqrt((nrm ** 2).sum(axis=1, keepdims=True))
@@ -382,7 +388,7 @@ class MPSSimulation(ParticleSimulation):
         mag = np.sqrt((dr ** 2).sum(axis=1, keepdims=True))
         cap = 0.2 * self.l0
         dr *= np.minimum(1.0, cap / np.maximum(mag, 1e-300))
-        if self.case.solver.shifting_velocity == "taylor":
+        if s.shifting_velocity == "taylor":
             src = self._carries_pressure
             for a in range(self.dim):
                 ga = op.gradient_renormalised(pos, np.ascontiguousarray(vel[:, a]), ptr, idx, self.re_g,
@@ -391,7 +397,7 @@ class MPSSimulation(ParticleSimulation):
         pos[f] += dr[f]
         self.timers["operators"] += _time.perf_counter() - t
 
-    def stabilize(self, pos, vel, dt, ptr, idx):
+    def stabilize(self, pos, vel, dt, ptr, idx, surface=None):
         """Dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013) of the pairs closer than
         ``dynamic_stabilization`` l0, in place. By default after the velocity correction (eq 25);
         with ``dynamic_stabilization_stage = "before_ppe"`` on V*, U* (after eq 24 and the
@@ -399,8 +405,17 @@ class MPSSimulation(ParticleSimulation):
         answers its divergence in the same step instead of the next one."""
         s = self.case.solver
         t = _time.perf_counter()
+        moving, solid = self.fluid, self._carries_pressure | self.dummy
+        if s.dynamic_stabilization_layer is not None:
+            # only the fluid within the layer distance of a wall/dummy or free-surface particle
+            marked = self.wall | self.dummy
+            if surface is not None:
+                marked = marked | (surface & self.fluid)
+            near = op.near_mask(pos, self.nlist.ptr, self.nlist.idx, s.dynamic_stabilization_layer * self.l0,
+                                marked, self.fluid, self.period)
+            moving = self.fluid & near
         self.stats["ds_pairs"] += int(op.dynamic_stabilization(
-            pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, self.fluid, self._carries_pressure | self.dummy, dt,
+            pos, vel, ptr, idx, s.dynamic_stabilization * self.l0, moving, solid, dt,
             self.period, s.dynamic_stabilization_strength))
         self.timers["operators"] += _time.perf_counter() - t
 
@@ -432,7 +447,7 @@ class MPSSimulation(ParticleSimulation):
         pos[f] += dt * dv[f]  # eqs 25, 27
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
             ptr, idx = self._near(pos)
-            self.stabilize(pos, vel, dt, ptr, idx)
+            self.stabilize(pos, vel, dt, ptr, idx, surface)
         if s.shifting > 0:
             self.shift(pos, vel)
         self.walls.apply(pos, vel, f)
