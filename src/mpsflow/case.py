@@ -164,7 +164,9 @@ class Solver(_Section):
     # strong shifting that Taylor-Green needs without dynamic stabilisation (0.2: it has no wall
     # and no surface) go with the default's 0.02 next to walls and surfaces, where 0.2 breaks still
     # water (hydrostatic_2d l0 0.01, 1-2 s: +-41% with the mixed source, +-62% with the state form;
-    # only in the free-surface layer: still +-40%) (docs/pressure-study.md, seventh session)
+    # only in the free-surface layer: still +-40%). Measured, it does not help: shifting 0.2 with 0.02
+    # in this layer still gives +-43.5% (the interior's shifting breaks still water too), so it is a
+    # tool for experiments, not part of a scheme (docs/pressure-study.md, seventh session)
     shifting_near_boundary: float | None = Field(default=None, ge=0, le=1.0)
     # velocity of a shifted particle: "none" (it keeps its velocity, the default) or "taylor": the
     # velocity field at the shifted position, u_i + (dr_i . <grad>) u_i (first-order Taylor step,
@@ -188,11 +190,13 @@ class Solver(_Section):
     # lattice is unstable to rows sliding past each other (docs/pressure-study.md); this holds it.
     dynamic_stabilization: float = Field(default=0.99, ge=0, le=1.5)
     dynamic_stabilization_strength: float = Field(default=0.3, gt=0, le=1.0)
-    # where the stabilisation acts: None (the default) on every fluid particle; a distance d (in l0,
-    # at most 3, within the neighbour list) only on the fluid particles within d of a wall/dummy particle or of a
-    # free-surface particle (a pair with an interior particle then moves the layer particle alone).
+    # where the stabilisation acts: None (the default) on every fluid particle; a distance d (in
+    # l0, at most 3: within the neighbour list) only on the fluid particles within d of a wall,
+    # dummy or free-surface particle (a pair with an interior particle moves the layer one alone).
     # Taylor-Green (no wall, no surface) strains the lattice by 5% a step and DS at 0.99 l0 fires on
-    # 2.1-2.2 pairs per particle per step there, costing 25-45% of the velocity (sixth session)
+    # 2.1-2.2 pairs per particle per step there, costing 25-45% of the velocity (sixth session).
+    # Measured, still water needs DS in the interior: the default with a 3 l0 layer gives +-62.7%
+    # (hydrostatic_2d l0 0.01, 1-2 s; default 1.3%) (docs/pressure-study.md, seventh session)
     dynamic_stabilization_layer: float | None = Field(default=None, gt=0, le=3.0)
     # where the stabilisation acts: "after_correction" (after eq 25, Tsuruta et al.) or
     # "before_ppe" (on V*, U*, so that eq 41's source includes its velocity)

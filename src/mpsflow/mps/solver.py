@@ -367,7 +367,9 @@ class MPSSimulation(ParticleSimulation):
         velocities are not changed; with "taylor" each shifted particle takes the velocity field at
         its new position, u_i + (dr_i . <grad>) u_i, the gradient being the renormalised form of
         the seed's eq 19 at the unshifted positions (``gradient_renormalised``; wall particles
-        enter with their own velocity)."""
+        enter with their own velocity). With ``shifting_near_boundary`` the fluid within re_l of a
+        wall, dummy or free-surface particle is shifted with that coefficient instead. Applied to
+        U[n+1] after eqs 25 and 27 (not in the seed)."""
         ptr, idx = self._near(pos)
         t = _time.perf_counter()
         f = self.fluid
@@ -402,7 +404,9 @@ class MPSSimulation(ParticleSimulation):
         ``dynamic_stabilization`` l0, in place. By default after the velocity correction (eq 25);
         with ``dynamic_stabilization_stage = "before_ppe"`` on V*, U* (after eq 24 and the
         collisions), so that eq 41's source sees the stabilisation's velocity and the pressure
-        answers its divergence in the same step instead of the next one."""
+        answers its divergence in the same step instead of the next one. With
+        ``dynamic_stabilization_layer`` only the fluid within that many l0 of a wall, dummy or
+        free-surface particle (``surface``, the free surface of eq 41's solve) is moved."""
         s = self.case.solver
         t = _time.perf_counter()
         moving, solid = self.fluid, self._carries_pressure | self.dummy
