@@ -367,13 +367,21 @@ class MPSSimulation(ParticleSimulation):
         velocities are not changed; with "taylor" each shifted particle takes the velocity field at
         its new position, u_i + (dr_i . <grad>) u_i, the gradient being the renormalised form of
         the seed's eq 19 at the unshifted positions (``gradient_renormalised``; wall particles
-        enter with their own velocity)."""
+        enter with their own velocity). With ``shifting_near_boundary`` the fluid within re_l of a
+        wall, dummy or free-surface particle is shifted with that coefficient instead. Applied to
+        U[n+1] after eqs 25 and 27 (not in the seed)."""
         ptr, end, idx = self._near(pos)
         t = _time.perf_counter()
         f = self.fluid
         n_now, g = op.number_density_with_gradient(pos, ptr, end, idx, self.re_n, self._everyone, f, self.period)
-        dr = -(self.case.solver.shifting * self.l0 ** 2 / self.n0) * g
+        s = self.case.solver
+        dr = -(s.shifting * self.l0 ** 2 / self.n0) * g
         surf = f & (n_now < self.beta * self.n0)
+        if s.shifting_near_boundary is not None:
+            # the boundary layer: the fluid within re_l of a wall, dummy or free-surface particle
+            layer = op.near_mask(pos, *self.nlist.full, self.re_l, surf | self.wall | self.dummy, f,
+                                 self.period)
+            dr[layer] = -(s.shifting_near_boundary * self.l0 ** 2 / self.n0) * g[layer]
         if surf.any():
             nrm = g[surf]
             nn = np.sqrt((nrm ** 2).sum(axis=1, keepdims=True))
@@ -382,7 +390,7 @@ class MPSSimulation(ParticleSimulation):
         mag = np.sqrt((dr ** 2).sum(axis=1, keepdims=True))
         cap = 0.2 * self.l0
         dr *= np.minimum(1.0, cap / np.maximum(mag, 1e-300))
-        if self.case.solver.shifting_velocity == "taylor":
+        if s.shifting_velocity == "taylor":
             src = self._carries_pressure
             for a in range(self.dim):
                 ga = op.gradient_renormalised(pos, np.ascontiguousarray(vel[:, a]), ptr, end, idx, self.re_g,
@@ -391,16 +399,27 @@ class MPSSimulation(ParticleSimulation):
         pos[f] += dr[f]
         self.timers["operators"] += _time.perf_counter() - t
 
-    def stabilize(self, pos, vel, dt, ptr, end, idx):
+    def stabilize(self, pos, vel, dt, ptr, end, idx, surface=None):
         """Dynamic stabilisation (Tsuruta, Khayyer & Gotoh 2013) of the pairs closer than
         ``dynamic_stabilization`` l0, in place. By default after the velocity correction (eq 25);
         with ``dynamic_stabilization_stage = "before_ppe"`` on V*, U* (after eq 24 and the
         collisions), so that eq 41's source sees the stabilisation's velocity and the pressure
-        answers its divergence in the same step instead of the next one."""
+        answers its divergence in the same step instead of the next one. With
+        ``dynamic_stabilization_layer`` only the fluid within that many l0 of a wall, dummy or
+        free-surface particle (``surface``, the free surface of eq 41's solve) is moved."""
         s = self.case.solver
         t = _time.perf_counter()
+        moving, solid = self.fluid, self._carries_pressure | self.dummy
+        if s.dynamic_stabilization_layer is not None:
+            # only the fluid within the layer distance of a wall/dummy or free-surface particle
+            marked = self.wall | self.dummy
+            if surface is not None:
+                marked = marked | (surface & self.fluid)
+            near = op.near_mask(pos, *self.nlist.full, s.dynamic_stabilization_layer * self.l0,
+                                marked, self.fluid, self.period)
+            moving = self.fluid & near
         self.stats["ds_pairs"] += int(op.dynamic_stabilization(
-            pos, vel, ptr, end, idx, s.dynamic_stabilization * self.l0, self.fluid, self._carries_pressure | self.dummy, dt,
+            pos, vel, ptr, end, idx, s.dynamic_stabilization * self.l0, moving, solid, dt,
             self.period, s.dynamic_stabilization_strength))
         self.timers["operators"] += _time.perf_counter() - t
 
@@ -432,7 +451,7 @@ class MPSSimulation(ParticleSimulation):
         pos[f] += dt * dv[f]  # eqs 25, 27
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
             ptr, end, idx = self._near(pos)
-            self.stabilize(pos, vel, dt, ptr, end, idx)
+            self.stabilize(pos, vel, dt, ptr, end, idx, surface)
         if s.shifting > 0:
             self.shift(pos, vel)
         self.walls.apply(pos, vel, f)
