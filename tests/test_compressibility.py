@@ -75,6 +75,6 @@ def test_stabilisation_before_the_pressure_equation_keeps_still_water():
 
 def test_options_are_validated():
     for bad in ["solver.compressibility_start=later", "solver.bulk_viscosity=-1",
-                "solver.dynamic_stabilization_stage=never"]:
+                "solver.dynamic_stabilization_stage=never", "solver.surface_onset=later"]:
         with pytest.raises(CaseError):
             mpsflow.load_case("hydrostatic_2d", [bad])

@@ -143,6 +143,15 @@ class Solver(_Section):
     # l0 = 0.01: 1.23% against 0.58%), so the default stays "number_density" (fifth session)
     surface_detection: Literal["number_density", "distribution", "count", "count_wall"] = "number_density"
     count_threshold: float = Field(default=0.85, gt=0, le=1.0)
+    # where a particle may become free surface: "anywhere" (the test alone) or "adjacent": after
+    # the first step only a particle that was surface, or within re_number_density of one, at the
+    # step before (the free surface is a connected boundary moving at the flow speed, under 1 l0 a
+    # step at the Courant limit; it cannot open in the interior in one step). Why (exp-surf7): in
+    # the still tank (l0 = 0.01, damped-state) single steps flagged a bottom-row particle next to
+    # the probe (n* = 0.97 n0, two neighbours of twelve missing for one step), P = 0 there dropped
+    # the bottom probe to 0.68 rho g H for that step; over 2 s 210 steps had a particle deeper than
+    # 4 l0 flagged (0 with "adjacent", tests/test_surface_detection.py)
+    surface_onset: Literal["anywhere", "adjacent"] = "anywhere"
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
     # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"

@@ -200,8 +200,13 @@ class MPSSimulation(ParticleSimulation):
         self.pressure_elastic = pe
 
     def detect_surface(self, pos, n_star):
-        """Free-surface particles (Dirichlet P = 0): n* < beta n0 (Koshizuka & Oka), and with
-        ``surface_detection = "distribution"`` only where the neighbourhood is one-sided."""
+        """Free-surface particles (Dirichlet P = 0, the boundary condition of eq 41): n* < beta n0
+        (Koshizuka & Oka), and with ``surface_detection = "distribution"`` only where the
+        neighbourhood is one-sided, with "count" only where fewer than count_threshold N0
+        neighbours are within re. With ``surface_onset = "adjacent"`` (after the first step) only
+        particles that were surface, or had a surface particle within re_number_density, at the
+        step before: the surface moves under one l0 a step, so an interior particle beside a
+        one-step vacancy is not a free surface."""
         s = self.case.solver
         surface = (n_star < self.beta * self.n0) & self._carries_pressure
         if s.surface_detection in ("count", "count_wall"):
@@ -212,6 +217,9 @@ class MPSSimulation(ParticleSimulation):
             off = op.neighbor_offset(pos, self.nlist.ptr, self.nlist.idx, self.re_l, self._everyone, surface,
                                      self.period)
             surface &= off > s.distribution_threshold * self.l0
+        if s.surface_onset == "adjacent" and self.step_count > 0:
+            # only where the last step's free surface was within re (see case.Solver.surface_onset)
+            surface &= op.near_mask(pos, *self._near(), self.re_n, self.free_surface, self._everyone, self.period)
         return surface
 
     def number_unknowns(self, surface):
