@@ -70,14 +70,15 @@ def _vacancy(sim, pos):
     sim._test_i = i
 
 
-def test_adjacent_onset_ignores_a_vacancy_deep_in_the_water():
+@pytest.mark.parametrize("onset", ["adjacent", "adjacent_or_zero"])
+def test_adjacent_onset_ignores_a_vacancy_deep_in_the_water(onset):
     """A bottom-row particle beside a one-step vacancy meets the count test (n* = 0.82 n0, 10 of 12
     neighbours); the free surface is 0.5 m above it, so "adjacent" keeps it an unknown. Elsewhere
     (away from the vacancy and the parked particles) the flags are those of the test alone."""
     sim, pos, s_any = _onset("anywhere", _vacancy)
     i = sim._test_i
     assert s_any[i]
-    sim2, pos2, s_adj = _onset("adjacent", _vacancy)
+    sim2, pos2, s_adj = _onset(onset, _vacancy)
     assert not s_adj[i]
     hole = ((pos - pos[i]) ** 2).sum(1) < (3 * sim.l0) ** 2  # the particle and the rest of the vacancy's rim
     assert s_adj[hole & sim._carries_pressure].sum() == 0
@@ -100,3 +101,16 @@ def test_adjacent_onset_follows_a_falling_surface():
     assert second.sum() > 10
     assert s_any[second].all() and s_adj[second].all()
     assert (s_any == s_adj).all()
+
+
+def test_adjacent_or_zero_lets_a_void_open_where_the_pressure_is_zero():
+    """The same vacancy where the last step's pressure fell to zero (a tensile region, P >= 0
+    enforced): the water may part there, so "adjacent_or_zero" flags the particle again."""
+    def zero_then_vacancy(sim, pos):
+        _vacancy(sim, pos)
+        near = ((pos - pos[sim._test_i]) ** 2).sum(1) < (3 * sim.l0) ** 2
+        sim.pressure[near & sim._carries_pressure] = 0.0
+    sim, _, s_zero = _onset("adjacent_or_zero", zero_then_vacancy)
+    assert s_zero[sim._test_i]
+    sim2, _, s_adj = _onset("adjacent", zero_then_vacancy)
+    assert not s_adj[sim2._test_i]

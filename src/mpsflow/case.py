@@ -151,7 +151,9 @@ class Solver(_Section):
     # the probe (n* = 0.97 n0, two neighbours of twelve missing for one step), P = 0 there dropped
     # the bottom probe to 0.68 rho g H for that step; over 2 s 210 steps had a particle deeper than
     # 4 l0 flagged (0 with "adjacent", tests/test_surface_detection.py)
-    surface_onset: Literal["anywhere", "adjacent"] = "anywhere"
+    # "adjacent_or_zero": also next to a particle whose pressure was <= 0 at the step before (with
+    # P >= 0 enforced, a void can open in the water only where the pressure has fallen to zero)
+    surface_onset: Literal["anywhere", "adjacent", "adjacent_or_zero"] = "anywhere"
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
     # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"

@@ -217,9 +217,12 @@ class MPSSimulation(ParticleSimulation):
             off = op.neighbor_offset(pos, self.nlist.ptr, self.nlist.idx, self.re_l, self._everyone, surface,
                                      self.period)
             surface &= off > s.distribution_threshold * self.l0
-        if s.surface_onset == "adjacent" and self.step_count > 0:
+        if s.surface_onset != "anywhere" and self.step_count > 0:
             # only where the last step's free surface was within re (see case.Solver.surface_onset)
-            surface &= op.near_mask(pos, *self._near(), self.re_n, self.free_surface, self._everyone, self.period)
+            seed = self.free_surface
+            if s.surface_onset == "adjacent_or_zero":  # or a particle at zero pressure (a void may open there)
+                seed = seed | (self._carries_pressure & (self.pressure <= 0.0))
+            surface &= op.near_mask(pos, *self._near(), self.re_n, seed, self._everyone, self.period)
         return surface
 
     def number_unknowns(self, surface):
