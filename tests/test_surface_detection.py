@@ -55,7 +55,7 @@ def _onset(onset, move):
     pos = sim.pos.copy()
     move(sim, pos)
     sim.nlist.update(pos)
-    n = op.number_density(pos, sim.nlist.ptr, sim.nlist.idx, sim.re_n, sim.period)
+    n = op.number_density(pos, *sim.nlist.full, sim.re_n, sim.period)
     return sim, pos, sim.detect_surface(pos, n)
 
 
