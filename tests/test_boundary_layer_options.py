@@ -89,3 +89,21 @@ def test_shifting_near_boundary_scales_the_shift_in_the_layer_only():
     assert inner.sum() > 100 and near.sum() > 100
     np.testing.assert_allclose(dr_lay[f][inner], dr_all[f][inner], rtol=0, atol=1e-15)
     np.testing.assert_allclose(dr_lay[f][near], 0.1 * dr_all[f][near], rtol=1e-9, atol=1e-15)
+
+
+def test_strain_of_a_linear_flow_is_exact_off_the_lattice():
+    """``strain`` (tau |S|_F, shifting_strain's measure) of the pure strain u = (a x, -a y) plus a
+    rotation w (-y, x) is tau sqrt(2) a at every particle off the free-surface rows, on an
+    arrangement 0.1 l0 off the lattice: the renormalised gradient is exact for a linear field and
+    the rotation has no symmetric part."""
+    l0, a, w, dt = 0.02, 3.0, 5.0, 1e-3
+    sim = make_simulation(mpsflow.load_case("hydrostatic_2d", [f"particles.spacing={l0}", "solver.shifting_strain=3.0"]))
+    pos = sim.pos.copy()
+    f = sim.fluid
+    pos[f] += np.random.default_rng(2).normal(0, 0.1 * l0, (int(f.sum()), 2))
+    x, y = pos[:, 0] - 0.25, pos[:, 1] - 0.25
+    vel = np.c_[a * x - w * y, -a * y + w * x]
+    e = sim.strain(pos, vel, dt)
+    inner = f & (pos[:, 1] < 0.5 - 4 * l0)
+    assert inner.sum() > 400
+    np.testing.assert_allclose(e[inner], dt * math.sqrt(2) * a, rtol=1e-9)

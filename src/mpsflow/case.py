@@ -168,6 +168,13 @@ class Solver(_Section):
     # in this layer still gives +-43.5% (the interior's shifting breaks still water too), so it is a
     # tool for experiments, not part of a scheme (docs/pressure-study.md, seventh session)
     shifting_near_boundary: float | None = Field(default=None, ge=0, le=1.0)
+    # strain-adaptive shifting: each fluid particle is shifted with A_i = shifting + shifting_strain
+    # tau |S_i| (S the symmetric part of the renormalised velocity gradient, Frobenius norm; tau |S|
+    # is the lattice's strain per step); 0 = off (the default). Taylor-Green strains the lattice by
+    # up to 5% a step (l0 0.04) and needs A ~ 0.2 there without dynamic stabilisation, while still
+    # water (tau |S| ~ 1e-3) does not survive A = 0.1 (+-9.3%) or 0.2 (+-62%); 3 gives A ~ 0.2 at
+    # TG's stagnation points at l0 0.04 and ~0.02 in still water (docs/pressure-study.md, seventh session)
+    shifting_strain: float = Field(default=0.0, ge=0, le=100.0)
     # velocity of a shifted particle: "none" (it keeps its velocity, the default) or "taylor": the
     # velocity field at the shifted position, u_i + (dr_i . <grad>) u_i (first-order Taylor step,
     # Xu et al. 2009, Lind et al. 2012), with the renormalised gradient; without it shifting

@@ -360,7 +360,20 @@ class MPSSimulation(ParticleSimulation):
         self.timers["operators"] += _time.perf_counter() - t
         return -(dt / self.rho0) * g
 
-    def shift(self, pos, vel):
+    def strain(self, pos, vel, dt):
+        """tau |S_i|_F on the fluid particles at ``pos``: the strain of one step, S the symmetric part
+        of the renormalised velocity gradient (``gradient_renormalised``, the moment-corrected form of
+        the seed's eq 19; wall particles enter with their own velocity). Zero off the fluid."""
+        ptr, idx = self._near(pos)
+        f = self.fluid
+        G = np.zeros((self.n, self.dim, self.dim))
+        for a in range(self.dim):
+            G[:, a, :] = op.gradient_renormalised(pos, np.ascontiguousarray(vel[:, a]), ptr, idx, self.re_g,
+                                                  self.grad_coef, self._carries_pressure, f, self.period)
+        S = 0.5 * (G + G.transpose(0, 2, 1))
+        return dt * np.sqrt((S ** 2).sum(axis=(1, 2)))
+
+    def shift(self, pos, vel, e=None):
         """Particle shifting (Fickian, Lind et al. 2012 in number-density form): move each fluid
         particle down the number-density gradient, dr_i = -A l0^2 grad n_i / n0, |dr| <= 0.2 l0;
         on the free surface only the part along the surface. With ``shifting_velocity = "none"``
@@ -368,14 +381,18 @@ class MPSSimulation(ParticleSimulation):
         its new position, u_i + (dr_i . <grad>) u_i, the gradient being the renormalised form of
         the seed's eq 19 at the unshifted positions (``gradient_renormalised``; wall particles
         enter with their own velocity). With ``shifting_near_boundary`` the fluid within re_l of a
-        wall, dummy or free-surface particle is shifted with that coefficient instead. Applied to
-        U[n+1] after eqs 25 and 27 (not in the seed)."""
+        wall, dummy or free-surface particle is shifted with that coefficient instead; with
+        ``shifting_strain`` (``e`` = ``strain``, tau |S|) the coefficient is A_i = A + shifting_strain e_i.
+        Applied to U[n+1] after eqs 25 and 27 (not in the seed)."""
         ptr, idx = self._near(pos)
         t = _time.perf_counter()
         f = self.fluid
         n_now, g = op.number_density_with_gradient(pos, ptr, idx, self.re_n, self._everyone, f, self.period)
         s = self.case.solver
-        dr = -(s.shifting * self.l0 ** 2 / self.n0) * g
+        if e is not None and s.shifting_strain > 0:
+            dr = -((s.shifting + s.shifting_strain * e) * self.l0 ** 2 / self.n0)[:, None] * g
+        else:
+            dr = -(s.shifting * self.l0 ** 2 / self.n0) * g
         surf = f & (n_now < self.beta * self.n0)
         if s.shifting_near_boundary is not None:
             # the boundary layer: the fluid within re_l of a wall, dummy or free-surface particle
@@ -449,11 +466,13 @@ class MPSSimulation(ParticleSimulation):
         dv[~f] = 0.0
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
+        e = self.strain(pos, vel, dt) if s.shifting_strain > 0 and s.shifting > 0 else None
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
             ptr, idx = self._near(pos)
             self.stabilize(pos, vel, dt, ptr, idx, surface)
         if s.shifting > 0:
-            self.shift(pos, vel)
+            # strain of the step at U[n+1] before the stabilisation (as the experiments measured it)
+            self.shift(pos, vel, e)
         self.walls.apply(pos, vel, f)
         self.pos, self.vel = pos, vel
         self.pressure_temporal = p
