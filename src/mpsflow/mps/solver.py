@@ -135,8 +135,14 @@ class MPSSimulation(ParticleSimulation):
             b = b - b.mean()
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
-        x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner,
-                               pos=pos[unknown_mask], spacing=self.l0)
+        try:
+            x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner,
+                                   pos=pos[unknown_mask], spacing=self.l0)
+        except ZeroDivisionError:  # a CG or preconditioner breakdown: the matrix is no longer positive definite
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: pressure solve broke down (division by zero in "
+                f"the {s.preconditioner} preconditioned CG: eq 41's matrix is no longer positive definite, "
+                "usually after the particles blew up); hint: reduce time.courant") from None
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(
