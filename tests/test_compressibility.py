@@ -78,3 +78,28 @@ def test_options_are_validated():
                 "solver.dynamic_stabilization_stage=never", "solver.surface_onset=later"]:
         with pytest.raises(CaseError):
             mpsflow.load_case("hydrostatic_2d", [bad])
+
+
+def test_damped_state_scheme_keeps_the_still_column_in_place():
+    """The study's "damped-state" scheme in still water (l0 = 0.02, 0.5 s): no particle deeper
+    than 4 l0 is ever flagged free surface (P = 0 inside the water), the column neither rises nor
+    sinks (mean fluid height within 0.5% of the start; with shifting, the seventh session measured
+    +2.3% in 2 s at l0 = 0.01) and the bottom pressure is rho g H within the wall layer's 3%."""
+    from mpsflow.studies.pressure import SCHEMES
+
+    sim = make_simulation(mpsflow.load_case("hydrostatic_2d", ["output.progress=false", "particles.spacing=0.02"]
+                                            + SCHEMES["damped-state"]))
+    deep = sim._carries_pressure & (sim.pos[:, 1] < 0.5 - 4 * sim.l0)
+    y0 = sim.pos[sim.fluid, 1].mean()
+    p, flagged = [], 0
+    for _ in range(500):
+        sim.step(1e-3)
+        flagged += int((sim.free_surface & deep).sum())
+        p.append(_bottom(sim))
+    p = np.array(p[200:])
+    dy = sim.pos[sim.fluid, 1].mean() / y0 - 1.0
+    print(f"\ndamped-state still water 0.2-0.5 s: {p.mean():.4f} +- {100 * p.std():.2f}%, "
+          f"mean height {100 * dy:+.2f}%, deep flags {flagged}")
+    assert flagged == 0
+    assert abs(dy) < 0.005
+    assert abs(p.mean() - 1.0) < 0.03 and p.std() < 0.01

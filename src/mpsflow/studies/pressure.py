@@ -39,10 +39,15 @@ SCHEMES = {
     "smooth-flow": ['solver.divergence="renormalised"', "solver.mixed_relaxation=0.0",
                     "solver.dynamic_stabilization=0.0", "solver.shifting=0.2", 'solver.shifting_velocity="taylor"',
                     'solver.viscous_laplacian="corrected"'],
-    # opt-in, sixth session: damped equation-of-state compressibility, Lobovsky P1 noise under 10%
-    "damped-state": ["solver.compressibility=6e-6", 'solver.compressibility_form="state"',
+    # opt-in, sixth session: damped equation-of-state compressibility, Lobovsky P1 noise under 10%;
+    # seventh session (exp-surf7): no shifting (the one displacement outside the continuity
+    # equation the state form integrates: it made the still column rise and P_e drift 2% in 2 s),
+    # a free surface only next to the last one or to zero pressure (no flags deep in still water),
+    # and the softer alpha 1e-5 / mu_b 100 that still water at l0 0.01 now holds (0.9922 +- 0.31%)
+    "damped-state": ["solver.compressibility=1e-5", 'solver.compressibility_form="state"',
                      "solver.mixed_relaxation=0.0", 'solver.surface_detection="count"',
-                     'solver.compressibility_start="rest"', "solver.bulk_viscosity=160.0"],
+                     'solver.compressibility_start="rest"', "solver.bulk_viscosity=100.0",
+                     "solver.shifting=0.0", 'solver.surface_onset="adjacent_or_zero"'],
 }
 QUIET = ["output.progress=false", "output.animation=false", "output.vtu=false"]
 
