@@ -152,7 +152,9 @@ class Solver(_Section):
     # the bottom probe to 0.68 rho g H for that step; over 2 s 210 steps had a particle deeper than
     # 4 l0 flagged (0 with "adjacent", tests/test_surface_detection.py)
     # "adjacent_or_zero": also next to a particle whose pressure was <= 0 at the step before (with
-    # P >= 0 enforced, a void can open in the water only where the pressure has fallen to zero)
+    # P >= 0 enforced, a void can open in the water only where the pressure has fallen to zero).
+    # "adjacent" alone had violent events in 5 of 8 Lobovsky runs after t = 0.8 s (two blew up);
+    # "adjacent_or_zero" none in 3, still water as "adjacent" (docs/pressure-study.md, seventh session)
     surface_onset: Literal["anywhere", "adjacent", "adjacent_or_zero"] = "anywhere"
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
