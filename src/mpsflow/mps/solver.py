@@ -111,6 +111,17 @@ class MPSSimulation(ParticleSimulation):
         self.timers["operators"] += _time.perf_counter() - t
         return self.rho0 / jac
 
+    def _solve_spd(self, A, diag_pos, b, x0, rtol, maxiter, preconditioner, **kw):
+        """``ppe.solve_spd``, with a breakdown (CG dividing by zero: the matrix is no longer
+        positive definite, usually after the particles blew up) as a SimulationError."""
+        try:
+            return solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner, **kw)
+        except ZeroDivisionError:
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: pressure solve broke down (division by zero in "
+                f"the {preconditioner} preconditioned CG: the matrix is no longer positive definite, usually "
+                "after the particles blew up); hint: reduce time.courant") from None
+
     def solve_poisson(self, pos, dt, n_star, rhs, x0, counter):
         """Solve tau^2 (2d/(lambda n0)) sum_j w_ij (P_i - P_j) + alpha rho0 P_i = rhs_i (eq 41's
         matrix) on the non-surface fluid and wall particles at ``pos`` (number density ``n_star``
@@ -135,14 +146,8 @@ class MPSSimulation(ParticleSimulation):
             b = b - b.mean()
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
-        try:
-            x, it, res = solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations, s.preconditioner,
-                                   pos=pos[unknown_mask], spacing=self.l0)
-        except ZeroDivisionError:  # a CG or preconditioner breakdown: the matrix is no longer positive definite
-            raise SimulationError(
-                f"step {self.step_count}, t = {self.time:.6g} s: pressure solve broke down (division by zero in "
-                f"the {s.preconditioner} preconditioned CG: eq 41's matrix is no longer positive definite, "
-                "usually after the particles blew up); hint: reduce time.courant") from None
+        x, it, res = self._solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
+                                     s.preconditioner, pos=pos[unknown_mask], spacing=self.l0)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(
@@ -327,7 +332,8 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         # the accuracy of a solve from zero to REAL_PRESSURE_TOLERANCE: relative to G^T b, not to the small rhs
         rtol = min(0.5, REAL_PRESSURE_TOLERANCE * np.linalg.norm(G.T @ target) / max(np.linalg.norm(rhs), 1e-300))
-        y, it, res = solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations, REAL_PRESSURE_PRECONDITIONER)
+        y, it, res = self._solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations,
+                                     REAL_PRESSURE_PRECONDITIONER)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
         p = np.zeros(self.n)
         p[unknown_mask] = x_ref + y
