@@ -221,7 +221,10 @@ class Solver(_Section):
     # where the stabilisation acts: "after_correction" (after eq 25, Tsuruta et al.) or
     # "before_ppe" (on V*, U*, so that eq 41's source includes its velocity)
     dynamic_stabilization_stage: Literal["after_correction", "before_ppe"] = "after_correction"
-    compressibility: float = Field(default=0.45e-9, ge=0, allow_inf_nan=False)  # 1/Pa
+    # 1/Pa, or "sound_speed": alpha = 1/(rho0 c^2) with c = sound_speed_factor * max(sqrt(g H), U0),
+    # H the initial fluid's extent along gravity and U0 its largest initial speed (a sound speed
+    # scaled with the flow, as weakly-compressible SPH chooses c0 = 10 U; see sound_speed_factor)
+    compressibility: Union[Literal["sound_speed"], float] = 0.45e-9
     # how the compressibility term alpha rho0 P of eq 41's matrix enters: "absorbing" (Ikeda et al.
     # 2001's form: alpha rho0 P[n+1] alone, which with a velocity-divergence source pulls P towards
     # 0) or "state": the linear equation of state rho = rho0 (1 + alpha P) put into the discrete
@@ -236,7 +239,20 @@ class Solver(_Section):
     compressibility_start: Literal["incompressible", "rest"] = "incompressible"
     # bulk viscosity mu_b (Pa s) of the equation-of-state form, an implicit damping of its
     # acoustic part: P = P_e - mu_b div V[n+1] (see MPSSimulation.compressibility); 0 = off
-    bulk_viscosity: float = Field(default=0.0, ge=0, allow_inf_nan=False)
+    # or "sound_speed": mu_b = bulk_viscosity_factor * rho0 c l0 (c as for compressibility)
+    bulk_viscosity: Union[Literal["sound_speed"], float] = 0.0
+    # c = sound_speed_factor sqrt(g H): 5.83 is Lobovsky's tank (H = 0.3 m) at c = 10 m/s, where
+    # the state form with mu_b = 100 Pa s = 1.67 rho0 c l0 (l0 = 0.006) met every Lobovsky band
+    # (docs/pressure-study.md, seventh session)
+    sound_speed_factor: float = Field(default=5.83, gt=0, le=1000.0)
+    bulk_viscosity_factor: float = Field(default=1.67, ge=0, le=1000.0)
+
+    @field_validator("compressibility", "bulk_viscosity")
+    @classmethod
+    def _rule_or_nonnegative(cls, v):
+        if isinstance(v, float) and not (v >= 0 and math.isfinite(v)):
+            raise ValueError("must be 'sound_speed' or a number >= 0")
+        return v
     # the wall particles' rows of eq 41: "ppe" (the fluid's source, -tau rho0 div V* etc., at the
     # wall particle: the wall pressure is whatever stops the nearby particles' normal velocity in
     # one step) or "neumann": the fixed wall's exact condition dP/dn = rho0 g.n (the fluid's
@@ -259,6 +275,9 @@ class Solver(_Section):
     # Lobovsky P1 (experiment 3.04 peak, 0.707 plateau; P* 6.67, 0.618) least squares 79.7, 1.306,
     # noise 94%; divergence 1.69, 0.269, noise 71%. Measured in exp-realp; real_pressure stays off.
     real_pressure_form: Literal["divergence", "least_squares"] = "least_squares"
+    # the least-squares form's Tikhonov anchor delta (relative to the gradient matrix's rms column
+    # norm): it minimises |G P + (rho0/tau) V'|^2 + delta^2 |P - P*|^2 (see real_pressure_least_squares)
+    real_pressure_anchor: float = Field(default=1e-3, gt=0, le=10.0)
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
     # "multigrid": iterations flat in N, faster from ~10 k unknowns on in 2D; "auto" (the

@@ -52,6 +52,12 @@ class ParticleSimulation:
         self.walls = BoxWalls(case, self.period)
         self._probe_setup()
 
+    def initial_fluid_height(self) -> float:
+        """Height of the case's fluid along gravity: top of the highest block minus bottom of the
+        lowest (blocks' vertical axis = the last one)."""
+        blocks = self.case.fluid.block
+        return max(b.max[-1] for b in blocks) - min(b.min[-1] for b in blocks)
+
     # ------------------------------------------------------------------ counts
     @property
     def n(self) -> int:

@@ -16,7 +16,7 @@ import time as _time
 
 import numpy as np
 
-from ..errors import SimulationError
+from ..errors import CaseError, SimulationError
 from ..simulation import ParticleSimulation
 from . import operators as op
 from .ppe import anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_spd
@@ -55,6 +55,32 @@ class MPSSimulation(ParticleSimulation):
         self.timers = {"neighbors": 0.0, "operators": 0.0, "ppe_assembly": 0.0, "ppe_solve": 0.0}
         self._carries_pressure = self.fluid | self.wall
         self._everyone = np.ones(self.n, np.bool_)
+        self.alpha, self.mu_b, self.sound_speed = self.acoustic_constants()
+
+    def acoustic_constants(self):
+        """(alpha, mu_b, c): the compressibility (1/Pa) of eq 41's matrix, the bulk viscosity
+        (Pa s) of the equation-of-state form and the sound speed c = 1/sqrt(rho0 alpha) (inf when
+        alpha = 0). A setting "sound_speed" takes c = sound_speed_factor max(sqrt(|g| H), U0) (H
+        the fluid's initial height, U0 its largest initial speed), alpha = 1/(rho0 c^2), and
+        mu_b = bulk_viscosity_factor rho0 c l0: the acoustic part then has the same Mach number
+        and the same damping per wavelength (mu_b / (rho0 c l0)) in every tank and resolution."""
+        s = self.case.solver
+        g = float(np.sqrt((self.gravity ** 2).sum()))
+        u0 = float(np.sqrt((self.vel[self.fluid] ** 2).sum(1)).max()) if self.n_fluid0 else 0.0
+        c = s.sound_speed_factor * max(np.sqrt(g * self.initial_fluid_height()), u0)
+        if "sound_speed" in (s.compressibility, s.bulk_viscosity) and not c > 0:
+            key = "compressibility" if s.compressibility == "sound_speed" else "bulk_viscosity"
+            raise CaseError(f"case key 'solver.{key}' = 'sound_speed': no gravity and no initial velocity to "
+                            "scale the sound speed with; give a number")
+        alpha = 1.0 / (self.rho0 * c * c) if s.compressibility == "sound_speed" else float(s.compressibility)
+        if s.compressibility != "sound_speed":
+            c = 1.0 / np.sqrt(self.rho0 * alpha) if alpha > 0 else np.inf
+        mu_b = s.bulk_viscosity_factor * self.rho0 * c * self.l0 if s.bulk_viscosity == "sound_speed" \
+            else float(s.bulk_viscosity)
+        if not np.isfinite(mu_b):
+            raise CaseError("case key 'solver.bulk_viscosity' = 'sound_speed': solver.compressibility is 0 "
+                            "(an infinite sound speed); give a number")
+        return alpha, mu_b, float(c)
 
     # ------------------------------------------------------------------ pieces of the step
     def _neighbors(self, pos):
@@ -179,9 +205,9 @@ class MPSSimulation(ParticleSimulation):
         s = self.case.solver
         if s.compressibility_form == "state" and self.step_count == 0:
             return 0.0
-        if s.compressibility_form == "state" and s.bulk_viscosity > 0:
-            return s.compressibility / (1.0 + s.compressibility * s.bulk_viscosity / dt)
-        return s.compressibility
+        if s.compressibility_form == "state" and self.mu_b > 0:
+            return self.alpha / (1.0 + self.alpha * self.mu_b / dt)
+        return self.alpha
 
     def rest_pressure(self, pos, vel, dt, n_star, p_incompressible):
         """The equation-of-state form's first pressure with ``compressibility_start = "rest"``: the
@@ -202,10 +228,10 @@ class MPSSimulation(ParticleSimulation):
         of the pressure solved with the bulk viscosity (see ``compressibility``); P_e = P
         without it and on the first step. P_e = 0 on the free surface and where P was clamped."""
         s = self.case.solver
-        if s.bulk_viscosity <= 0 or self.step_count == 0 or s.compressibility <= 0:
+        if self.mu_b <= 0 or self.step_count == 0 or self.alpha <= 0:
             self.pressure_elastic = p.copy()
             return
-        r = self.compressibility(dt) / s.compressibility
+        r = self.compressibility(dt) / self.alpha
         pe = self.pressure_elastic + r * (p - self.pressure_elastic)
         pe[surface | (p <= 0.0)] = 0.0
         self.pressure_elastic = pe
@@ -310,8 +336,11 @@ class MPSSimulation(ParticleSimulation):
         a pressure that the correction reproduces exactly (a linear one with the renormalised
         model) is recovered exactly. Solved as the normal equations
         (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by preconditioned CG from ``p_ref``
-        (P*): delta = 1e-3 of G's rms column norm holds the unknowns no fluid row sees (wall
-        particles out of every fluid particle's reach) at p_ref."""
+        (P*): delta = ``solver.real_pressure_anchor`` times G's rms column norm holds the
+        unknowns no fluid row sees (wall particles out of every fluid particle's reach) at p_ref,
+        and damps the modes that G barely sees (the wide stencil's odd-even modes, the wall
+        particles' values) towards p_ref. The momentum residual |G P + (rho0/tau) V'| / |(rho0/tau) V'|
+        of p_ref and of P[n+1] is kept in stats ("real_pressure_residual_ref" / "_new")."""
         import scipy.sparse as sp
 
         s = self.case.solver
@@ -322,7 +351,7 @@ class MPSSimulation(ParticleSimulation):
         x_ref = p_ref[unknown_mask]
         target = -(self.rho0 / dt) * dv[self.fluid].ravel()
         col2 = np.asarray(G.multiply(G).sum(axis=0)).ravel()
-        damp2 = 1e-6 * float(col2.sum()) / max(m, 1)
+        damp2 = s.real_pressure_anchor ** 2 * float(col2.sum()) / max(m, 1)
         N = (G.T @ G + damp2 * sp.identity(m, format="csr")).tocsr()
         N.sort_indices()
         rows = np.repeat(np.arange(m), np.diff(N.indptr))
@@ -335,6 +364,10 @@ class MPSSimulation(ParticleSimulation):
         y, it, res = self._solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations,
                                      REAL_PRESSURE_PRECONDITIONER)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
+        bn = max(float(np.linalg.norm(target)), 1e-300)
+        self.stats.setdefault("real_pressure_residual_ref", []).append(float(np.linalg.norm(G @ x_ref - target)) / bn)
+        self.stats.setdefault("real_pressure_residual_new", []).append(
+            float(np.linalg.norm(G @ (x_ref + y) - target)) / bn)
         p = np.zeros(self.n)
         p[unknown_mask] = x_ref + y
         if not surface.any():  # no free surface (periodic or closed box): mean fluid pressure = 0
@@ -528,6 +561,10 @@ class MPSSimulation(ParticleSimulation):
         if rp:
             out["real_pressure_iterations_mean"] = float(np.mean(rp))
             out["real_pressure_iterations_max"] = int(np.max(rp))
+            for k in ("ref", "new"):
+                r = self.stats.get(f"real_pressure_residual_{k}")
+                if r:
+                    out[f"real_pressure_momentum_residual_{k}_median"] = float(np.median(r))
         out.update({
             "ppe_iterations_mean": float(np.mean(it)),
             "ppe_iterations_max": int(np.max(it)),
@@ -536,6 +573,7 @@ class MPSSimulation(ParticleSimulation):
             "dynamic_stabilization_pairs": self.stats["ds_pairs"],  # pair corrections summed over the steps
             "floating_clusters_anchored": self.stats["floating_clusters"],
             "n0": self.n0, "n0_laplacian": self.n0_l, "lambda": self.lam,
+            "compressibility": self.alpha, "bulk_viscosity": self.mu_b, "sound_speed": self.sound_speed,
             "time_split_s": dict(self.timers),
         })
         return out

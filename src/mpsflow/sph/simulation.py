@@ -114,7 +114,7 @@ class WCSPHSimulation(ParticleSimulation):
         self.mass = self.rho0 * l0 ** self.dim
         self.gamma = s.gamma
         self.g_abs = float(np.sqrt((self.gravity ** 2).sum()))
-        self.fluid_height = self._fluid_height()
+        self.fluid_height = self.initial_fluid_height()
         if s.max_speed == "auto":
             if self.g_abs == 0.0 and s.sound_speed == "auto":
                 raise CaseError("case key 'solver.sph.sound_speed' = 'auto': no gravity to estimate the speed "
@@ -149,12 +149,6 @@ class WCSPHSimulation(ParticleSimulation):
         self.acceleration()  # the walls' state and the rates of the start (the first frame shows wall pressures)
 
     # ------------------------------------------------------------------ set-up
-    def _fluid_height(self) -> float:
-        """Height of the fluid along gravity: top of the highest block minus bottom of the lowest
-        (blocks' vertical axis = the last one)."""
-        blocks = self.case.fluid.block
-        return max(b.max[-1] for b in blocks) - min(b.min[-1] for b in blocks)
-
     def _hydrostatic_start(self) -> None:
         """Start from hydrostatic equilibrium. In each vertical lattice column a particle with k
         particles above it carries p = rho0 g l0 (k + 1/2) (the weight above it), rho from the
