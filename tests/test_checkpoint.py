@@ -120,7 +120,8 @@ def test_restored_simulation_continues_bit_identically(tmp_path):
     b = make_simulation(case)
     restore_simulation(b, read_checkpoint(ck))
     assert same_state(a, b) == []
-    assert b.pressure is b.pressure_temporal  # one array in the run, one array again
+    # P* and P[n+1] (real pressure on: two arrays); with it off one array in the run, one again
+    assert (b.pressure is b.pressure_temporal) == (a.pressure is a.pressure_temporal)
     for _ in range(25):
         dt = a.stable_dt()
         assert b.stable_dt() == dt

@@ -6,8 +6,12 @@ import pytest
 import mpsflow
 from mpsflow.errors import CaseError
 from mpsflow.runner import make_simulation
+from mpsflow.studies.pressure import MIXED
 
-STATE = ["particles.spacing=0.02", "solver.compressibility=3e-6", "solver.compressibility_form=state",
+# the state form's pieces one at a time, on the previous default (MIXED: absorbing form,
+# shifting 0.02, ...) and reading P* (real_pressure off); the default scheme as a whole is
+# tested at the end
+STATE = MIXED + ["solver.real_pressure=false", "particles.spacing=0.02", "solver.compressibility=3e-6", "solver.compressibility_form=state",
          "solver.mixed_relaxation=0", "solver.surface_detection=count"]
 RHO_G_H = 1000.0 * 9.81 * 0.5
 
@@ -80,15 +84,14 @@ def test_options_are_validated():
             mpsflow.load_case("hydrostatic_2d", [bad])
 
 
-def test_damped_state_scheme_keeps_the_still_column_in_place():
-    """The study's "damped-state" scheme in still water (l0 = 0.02, 0.5 s): no particle deeper
-    than 4 l0 is ever flagged free surface (P = 0 inside the water), the column neither rises nor
-    sinks (mean fluid height within 0.5% of the start; with shifting, the seventh session measured
-    +2.3% in 2 s at l0 = 0.01) and the bottom pressure is rho g H within the wall layer's 3%."""
-    from mpsflow.studies.pressure import SCHEMES
-
-    sim = make_simulation(mpsflow.load_case("hydrostatic_2d", ["output.progress=false", "particles.spacing=0.02"]
-                                            + SCHEMES["damped-state"]))
+def test_default_scheme_keeps_the_still_column_in_place():
+    """The default scheme (damped equation of state at the tank's sound speed, real pressure
+    P[n+1]) in still water (l0 = 0.02, 0.5 s): no particle deeper than 4 l0 is ever flagged free
+    surface (P = 0 inside the water), the column neither rises nor sinks (mean fluid height
+    within 0.5% of the start; with shifting, the seventh session measured +2.3% in 2 s at
+    l0 = 0.01) and the bottom pressure is rho g H within the wall layer's 3%, std under 1%."""
+    sim = make_simulation(mpsflow.load_case("hydrostatic_2d", ["output.progress=false", "particles.spacing=0.02"]))
+    assert sim.case.solver.real_pressure and sim.case.solver.compressibility == "sound_speed"
     deep = sim._carries_pressure & (sim.pos[:, 1] < 0.5 - 4 * sim.l0)
     y0 = sim.pos[sim.fluid, 1].mean()
     p, flagged = [], 0
@@ -98,8 +101,35 @@ def test_damped_state_scheme_keeps_the_still_column_in_place():
         p.append(_bottom(sim))
     p = np.array(p[200:])
     dy = sim.pos[sim.fluid, 1].mean() / y0 - 1.0
-    print(f"\ndamped-state still water 0.2-0.5 s: {p.mean():.4f} +- {100 * p.std():.2f}%, "
+    print(f"\ndefault still water 0.2-0.5 s: {p.mean():.4f} +- {100 * p.std():.2f}%, "
           f"mean height {100 * dy:+.2f}%, deep flags {flagged}")
     assert flagged == 0
     assert abs(dy) < 0.005
     assert abs(p.mean() - 1.0) < 0.03 and p.std() < 0.01
+
+
+def test_sound_speed_rule_scales_with_the_tank():
+    """compressibility = bulk_viscosity = "sound_speed": c = 5.83 sqrt(g H) (10 m/s in Lobovsky's
+    0.3 m tank, the measured Lobovsky setting alpha 1e-5, mu_b 100 Pa s at l0 0.006), alpha =
+    1/(rho0 c^2), mu_b = 1.67 rho0 c l0; without gravity the initial speed sets c."""
+    sim = make_simulation(mpsflow.load_case("dam_break_lobovsky_2d", []))
+    c = 5.83 * np.sqrt(9.81 * 0.3)
+    assert sim.sound_speed == pytest.approx(c, rel=1e-12)
+    assert sim.alpha == pytest.approx(1.0 / (1000.0 * c * c), rel=1e-12)
+    assert sim.mu_b == pytest.approx(1.67 * 1000.0 * c * 0.006, rel=1e-12)
+    assert sim.alpha == pytest.approx(1e-5, rel=1e-3) and sim.mu_b == pytest.approx(100.0, rel=3e-3)
+    tg = make_simulation(mpsflow.load_case("taylor_green_2d", ["particles.spacing=0.05"]))
+    umax = np.sqrt((tg.vel[tg.fluid] ** 2).sum(1)).max()
+    assert tg.sound_speed == pytest.approx(5.83 * umax, rel=1e-12)
+    fixed = make_simulation(mpsflow.load_case("hydrostatic_2d", ["particles.spacing=0.05", "solver.compressibility=4e-6",
+                                                                  "solver.bulk_viscosity=50"]))
+    assert (fixed.alpha, fixed.mu_b) == (4e-6, 50.0) and fixed.sound_speed == pytest.approx(1 / np.sqrt(4e-3))
+
+
+def test_sound_speed_rule_needs_a_speed():
+    case = mpsflow.load_case("hydrostatic_2d", ["particles.spacing=0.05", "physics.gravity=[0.0, 0.0]"])
+    with pytest.raises(CaseError, match="solver.compressibility"):
+        make_simulation(case)
+    for bad in ["solver.compressibility=-1e-6", "solver.bulk_viscosity=inf", 'solver.compressibility="fast"']:
+        with pytest.raises(CaseError, match=bad.split("=")[0]):
+            mpsflow.load_case("hydrostatic_2d", [bad])

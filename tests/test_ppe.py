@@ -10,6 +10,13 @@ import mpsflow
 from mpsflow.mps import ppe
 from mpsflow.mps import solver as mps_solver
 from mpsflow.runner import make_simulation
+from mpsflow.studies.pressure import MIXED
+
+# the solvers are tested on the hard systems: eq 41 of the incompressible (absorbing 0.45e-9 1/Pa)
+# scheme, whose matrix is a pure Poisson operator. The default's equation of state adds alpha rho0
+# to the diagonal (a matrix ~5x better conditioned: mic 6-7 iterations a step on dam_break_2d), and
+# its real-pressure and rest-start solves go through solve_spd too
+HARD = [*MIXED, "solver.real_pressure=false"]
 
 COMPILED = ("jacobi", "ssor", "dic", "mic", "ic0")
 ALL = COMPILED + ("amg", "multigrid")
@@ -18,7 +25,7 @@ ALL = COMPILED + ("amg", "multigrid")
 def _capture(case, steps, overrides=(), with_positions=False):
     """(A, diag_pos, b, x0) of the pressure solves of the first ``steps`` steps of a case
     (and the unknowns' positions and l0 ``with_positions``)."""
-    c = mpsflow.load_case(case, ["output.animation=false", *overrides])
+    c = mpsflow.load_case(case, ["output.animation=false", *HARD, *overrides])
     got = []
     real = mps_solver.solve_spd
 
@@ -158,7 +165,7 @@ def dam_break_sizes():
     out = {}
     l0 = mpsflow.load_case("dam_break_2d", ["output.animation=false"]).particles.spacing
     for f in (1.0, 0.5):
-        c = mpsflow.load_case("dam_break_2d", {"output.animation": False, "particles.spacing": l0 * f})
+        c = mpsflow.load_case("dam_break_2d", ["output.animation=false", *HARD, f"particles.spacing={l0 * f}"])
         got = []
         real = mps_solver.solve_spd
 
@@ -248,7 +255,7 @@ def test_simulation_runs_with_multigrid():
     the same pressures as mic to the solver tolerance's order."""
     out = {}
     for pc in ("mic", "multigrid"):
-        c = mpsflow.load_case("dam_break_2d", {"output.animation": False, "solver.preconditioner": pc})
+        c = mpsflow.load_case("dam_break_2d", ["output.animation=false", *HARD, f'solver.preconditioner="{pc}"'])
         s = make_simulation(c)
         for _ in range(3):
             s.step(5e-4)

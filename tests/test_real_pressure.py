@@ -40,8 +40,14 @@ def test_least_squares_real_pressure_is_the_taylor_green_pressure():
     p = -rho U^2 e^{2bt} (cos 4 pi x + cos 4 pi y)/4 (mean removed) to a few per cent of its peak."""
     import math
 
-    case = mpsflow.load_case("taylor_green_2d", ["solver.real_pressure=true", "solver.real_pressure_form=least_squares",
-                                                 "particles.spacing=0.04"])
+    from mpsflow.studies.pressure import MIXED
+
+    # on the incompressible previous default: the default's sound speed (c = 5.83 U0 here) adds a
+    # compressibility error of its own (L1 0.161 for P* and P[n+1] alike at this time; see
+    # docs/pressure-study.md, eighth session), which is not the least-squares solve's to test
+    case = mpsflow.load_case("taylor_green_2d", MIXED + ["solver.real_pressure=true", "solver.real_pressure_anchor=1e-3",
+                                                         "solver.real_pressure_form=least_squares",
+                                                         "particles.spacing=0.04"])
     sim = make_simulation(case)
     while sim.time < 0.05:
         sim.step(sim.stable_dt())

@@ -140,8 +140,9 @@ class Solver(_Section):
     # "count_wall": the count criterion on the wall particles only (the fluid by n* alone)
     # "count_wall" fixes wet wall particles flagged P = 0 when the fluid stands 0.1 l0 off the wall
     # (tests/test_surface_detection.py) but doubled the still-water noise over 1-2 s (hydrostatic
-    # l0 = 0.01: 1.23% against 0.58%), so the default stays "number_density" (fifth session)
-    surface_detection: Literal["number_density", "distribution", "count", "count_wall"] = "number_density"
+    # l0 = 0.01: 1.23% against 0.58%), so it stayed "number_density" (fifth session); "count" is
+    # the default since the eighth session, as part of the damped equation-of-state scheme (below)
+    surface_detection: Literal["number_density", "distribution", "count", "count_wall"] = "count"
     count_threshold: float = Field(default=0.85, gt=0, le=1.0)
     # where a particle may become free surface: "anywhere" (the test alone) or "adjacent": after
     # the first step only a particle that was surface, or within re_number_density of one, at the
@@ -155,7 +156,7 @@ class Solver(_Section):
     # P >= 0 enforced, a void can open in the water only where the pressure has fallen to zero).
     # "adjacent" alone had violent events in 5 of 8 Lobovsky runs after t = 0.8 s (two blew up);
     # "adjacent_or_zero" none in 3, still water as "adjacent" (docs/pressure-study.md, seventh session)
-    surface_onset: Literal["anywhere", "adjacent", "adjacent_or_zero"] = "anywhere"
+    surface_onset: Literal["anywhere", "adjacent", "adjacent_or_zero"] = "adjacent_or_zero"
     distribution_threshold: float = Field(default=1.0, gt=0, le=10.0)
     relaxation: float = Field(default=0.2, gt=0, le=1.0)  # gamma
     # source of eq 41: "number_density" (Koshizuka & Oka: gamma rho0 (n*-n0)/n0) or "mixed"
@@ -166,12 +167,16 @@ class Solver(_Section):
     # hydrostatic_2d bottom pressure 0.997 +- 0.80% rho g H over 1-2 s (Koshizuka & Oka's scheme
     # with shifting: 3-6%), Lobovsky's P1 plateau -13% (K&O: +29%)
     source: Literal["number_density", "mixed", "deformation"] = "mixed"
-    mixed_relaxation: float = Field(default=0.1, ge=0, le=1.0)
+    # 0 with the equation-of-state form (the default since the eighth session): its elastic
+    # pressure already answers the accumulated compression; 0.1 was the fourth session's default
+    mixed_relaxation: float = Field(default=0.0, ge=0, le=1.0)
     # particle shifting coefficient A (dr = -A l0^2 grad n / n0 each step, Lind et al. 2012 in
     # number-density form; 0 = off). Not in the seed: measured on hydrostatic_2d it cuts the bottom
     # pressure noise from 22% to 3-4% of rho g H and the mean error from 3% to < 1%, and moves the
-    # dam-break front by < 0.3% (docs/pressure-study.md)
-    shifting: float = Field(default=0.02, ge=0, le=1.0)
+    # dam-break front by < 0.3% (docs/pressure-study.md). Off by default since the eighth session:
+    # it is the one displacement outside the continuity equation that the state form integrates
+    # (shifting 0.02 lifted the still column 2.3% in 2 s and P_e drifted with it, exp-surf7)
+    shifting: float = Field(default=0.0, ge=0, le=1.0)
     # shifting coefficient in the boundary layer: the fluid within re_laplacian of a wall, dummy or
     # free-surface (n < beta n0) particle; None = ``shifting`` everywhere (the default). Lets the
     # strong shifting that Taylor-Green needs without dynamic stabilisation (0.2: it has no wall
@@ -224,7 +229,7 @@ class Solver(_Section):
     # 1/Pa, or "sound_speed": alpha = 1/(rho0 c^2) with c = sound_speed_factor * max(sqrt(g H), U0),
     # H the initial fluid's extent along gravity and U0 its largest initial speed (a sound speed
     # scaled with the flow, as weakly-compressible SPH chooses c0 = 10 U; see sound_speed_factor)
-    compressibility: Union[Literal["sound_speed"], float] = 0.45e-9
+    compressibility: Union[Literal["sound_speed"], float] = "sound_speed"
     # how the compressibility term alpha rho0 P of eq 41's matrix enters: "absorbing" (Ikeda et al.
     # 2001's form: alpha rho0 P[n+1] alone, which with a velocity-divergence source pulls P towards
     # 0) or "state": the linear equation of state rho = rho0 (1 + alpha P) put into the discrete
@@ -232,15 +237,15 @@ class Solver(_Section):
     # added to the source (the acoustic part then runs at the sound speed c = 1/sqrt(rho0 alpha),
     # backward-Euler in time; the first step is solved with alpha = 0). Used by source = "mixed"
     # only. Measured on Lobovsky's P1 it trades spikes for acoustic ringing (docs/pressure-study.md)
-    compressibility_form: Literal["absorbing", "state"] = "absorbing"
+    compressibility_form: Literal["absorbing", "state"] = "state"
     # the equation-of-state form's initial pressure: "incompressible" (the first step solved with
     # alpha = 0) or "rest": the least-squares pressure that holds every fluid particle's predicted
     # acceleration at zero (hydrostatic for a fluid at rest); see MPSSimulation.rest_pressure
-    compressibility_start: Literal["incompressible", "rest"] = "incompressible"
+    compressibility_start: Literal["incompressible", "rest"] = "rest"
     # bulk viscosity mu_b (Pa s) of the equation-of-state form, an implicit damping of its
     # acoustic part: P = P_e - mu_b div V[n+1] (see MPSSimulation.compressibility); 0 = off
     # or "sound_speed": mu_b = bulk_viscosity_factor * rho0 c l0 (c as for compressibility)
-    bulk_viscosity: Union[Literal["sound_speed"], float] = 0.0
+    bulk_viscosity: Union[Literal["sound_speed"], float] = "sound_speed"
     # c = sound_speed_factor sqrt(g H): 5.83 is Lobovsky's tank (H = 0.3 m) at c = 10 m/s, where
     # the state form with mu_b = 100 Pa s = 1.67 rho0 c l0 (l0 = 0.006) met every Lobovsky band
     # (docs/pressure-study.md, seventh session)
@@ -263,8 +268,9 @@ class Solver(_Section):
     restitution: float = Field(default=0.2, ge=0, le=1.0)
     clamp_negative_pressure: bool = True
     # seed sections 25-26: report the pressure P[n+1] that satisfies the time-discrete N-S
-    # equation at the new positions U[n+1], instead of the temporary P* (eq 41)
-    real_pressure: bool = False
+    # equation at the new positions U[n+1], instead of the temporary P* (eq 41); on by default
+    # since the eighth session (least squares with real_pressure_anchor 0.3, below)
+    real_pressure: bool = True
     # "least_squares" (the default): P minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 with the
     # correction's own gradient (renormalised off the free-surface layer), i.e. the divergence form
     # with the consistent pair D = -G^T: hydrostatic_2d bottom P[n+1] 0.9858 +- 0.67% (l0 = 0.02) and
@@ -273,11 +279,17 @@ class Solver(_Section):
     # Laplacian, eq 19 divergence): 0.83-0.85 rho g H, biased low (V' = 0 on the walls, and the
     # Laplacian is not the divergence of the correction's gradient). Neither is fit for impacts yet:
     # Lobovsky P1 (experiment 3.04 peak, 0.707 plateau; P* 6.67, 0.618) least squares 79.7, 1.306,
-    # noise 94%; divergence 1.69, 0.269, noise 71%. Measured in exp-realp; real_pressure stays off.
+    # noise 94%; divergence 1.69, 0.269, noise 71% (measured in exp-realp, fifth session).
     real_pressure_form: Literal["divergence", "least_squares"] = "least_squares"
     # the least-squares form's Tikhonov anchor delta (relative to the gradient matrix's rms column
-    # norm): it minimises |G P + (rho0/tau) V'|^2 + delta^2 |P - P*|^2 (see real_pressure_least_squares)
-    real_pressure_anchor: float = Field(default=1e-3, gt=0, le=10.0)
+    # norm): it minimises |G P + (rho0/tau) V'|^2 + delta^2 |P - P*|^2 (see real_pressure_least_squares).
+    # Measured under the default scheme (eighth session), Lobovsky P1 noise / first peak / median
+    # momentum residual at U[n+1] of P* -> of P[n+1]: delta 1e-3 (the fifth to seventh sessions')
+    # 32.5% / 18.1 / 10.7% -> 6.85%; 0.1: 10.0% / 4.23 / 10.2% -> 6.87%; 0.3: 8.8% / 4.35 / 10.0% ->
+    # 7.05%; 1.0: 8.1% / 2.94 / 9.95% -> 8.15%. The weak anchor's noise lives in modes the momentum
+    # equation barely sees (the same residual at 0.1); 0.3 keeps most of the residual's fall and
+    # P*'s noise level. Still water (hydrostatic_2d l0 0.01, 1-2 s) P[n+1] at 0.3: 0.9901 +- 0.57%
+    real_pressure_anchor: float = Field(default=0.3, gt=0, le=10.0)
     tolerance: float = Field(default=1.0e-8, gt=0, lt=1.0)
     max_iterations: int = Field(default=5000, gt=0, le=10_000_000)
     # "multigrid": iterations flat in N, faster from ~10 k unknowns on in 2D; "auto" (the

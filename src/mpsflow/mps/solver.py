@@ -23,6 +23,9 @@ from .ppe import anchor_floating_clusters, assemble_ppe, neumann_wall_source, so
 
 REAL_PRESSURE_PRECONDITIONER = "ssor"  # normal equations (not an M-matrix): 82 iterations a step against Jacobi's 172, ic0 breaks down
 REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
+# the rest start's anchor: only the unknowns no fluid row sees stay at the incompressible guess
+# (which reads ~0.90 rho g H at the bottom of a still tank: the start must move away from it)
+REST_ANCHOR = 1e-3
 
 
 class MPSSimulation(ParticleSimulation):
@@ -221,7 +224,7 @@ class MPSSimulation(ParticleSimulation):
         not the weight of the column); taken as the equation of state's initial pressure, that
         10% deficit rings as the tank's acoustic mode (c / 4H = 9 Hz at alpha = 3e-6) for the whole
         run (docs/pressure-study.md, sixth session)."""
-        return self.real_pressure_least_squares(pos, self.vel - vel, dt, n_star, p_incompressible)
+        return self.real_pressure_least_squares(pos, self.vel - vel, dt, n_star, p_incompressible, REST_ANCHOR)
 
     def update_elastic_pressure(self, p, surface, dt):
         """P_e[n+1] = P_e[n] + (alpha_eff / alpha)(P[n+1] - P_e[n]): the equation of state's part
@@ -326,7 +329,7 @@ class MPSSimulation(ParticleSimulation):
         # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
         return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
 
-    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref):
+    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref, anchor=None):
         """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
         U[n+1], P = 0 on the free surface of U[n+1]: the least-squares solution of the seed's
         modified time-difference N-S equation (section 25, after eq 42; section 26) less eq 42,
@@ -336,7 +339,7 @@ class MPSSimulation(ParticleSimulation):
         a pressure that the correction reproduces exactly (a linear one with the renormalised
         model) is recovered exactly. Solved as the normal equations
         (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by preconditioned CG from ``p_ref``
-        (P*): delta = ``solver.real_pressure_anchor`` times G's rms column norm holds the
+        (P*): delta = ``anchor`` (default ``solver.real_pressure_anchor``) times G's rms column norm holds the
         unknowns no fluid row sees (wall particles out of every fluid particle's reach) at p_ref,
         and damps the modes that G barely sees (the wide stencil's odd-even modes, the wall
         particles' values) towards p_ref. The momentum residual |G P + (rho0/tau) V'| / |(rho0/tau) V'|
@@ -351,7 +354,8 @@ class MPSSimulation(ParticleSimulation):
         x_ref = p_ref[unknown_mask]
         target = -(self.rho0 / dt) * dv[self.fluid].ravel()
         col2 = np.asarray(G.multiply(G).sum(axis=0)).ravel()
-        damp2 = s.real_pressure_anchor ** 2 * float(col2.sum()) / max(m, 1)
+        anchor = s.real_pressure_anchor if anchor is None else anchor
+        damp2 = anchor ** 2 * float(col2.sum()) / max(m, 1)
         N = (G.T @ G + damp2 * sp.identity(m, format="csr")).tocsr()
         N.sort_indices()
         rows = np.repeat(np.arange(m), np.diff(N.indptr))

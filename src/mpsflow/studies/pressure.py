@@ -25,29 +25,28 @@ from .. import load_case, run
 from ..errors import SimulationError
 from ..validation import impact_metrics, lobovsky_pressure
 
+# the default of the fourth to seventh sessions: mixed source (relaxation 0.1), absorbing
+# compressibility 0.45e-9 1/Pa, shifting 0.02, surface by number density alone
+MIXED = ["solver.compressibility=0.45e-9", 'solver.compressibility_form="absorbing"',
+         'solver.compressibility_start="incompressible"', "solver.bulk_viscosity=0.0", "solver.mixed_relaxation=0.1",
+         "solver.shifting=0.02", 'solver.surface_detection="number_density"', 'solver.surface_onset="anywhere"']
 # Koshizuka & Oka's scheme: number-density source, eq 19 with the P^ floor, no stabilisation
-KO = ['solver.source="number_density"', 'solver.gradient="min"', "solver.dynamic_stabilization=0.0",
-      'solver.surface_detection="number_density"']
+KO = MIXED + ['solver.source="number_density"', 'solver.gradient="min"', "solver.dynamic_stabilization=0.0"]
 SCHEMES = {
     "standard": KO + ["solver.shifting=0.0"],
     "shifting": KO + ["solver.shifting=0.02"],  # the default until the fourth session
     "deformation": KO + ["solver.shifting=0.0", 'solver.source="deformation"', "solver.mixed_relaxation=0.01"],
     "deformation+shifting": KO + ["solver.shifting=0.02", 'solver.source="deformation"', "solver.mixed_relaxation=0.01"],
     "mixed+shifting": KO + ["solver.shifting=0.02", 'solver.source="mixed"', "solver.mixed_relaxation=0.01"],
-    "default": [],  # mixed source 0.1, renormalised interior gradient, dynamic stabilisation 0.99 l0 at 0.3
+    # mixed source 0.1, renormalised interior gradient, dynamic stabilisation 0.99 l0 at 0.3
+    "previous-default": MIXED,
+    # since the eighth session: the damped equation of state at c = 5.83 sqrt(gH), mu_b = 1.67
+    # rho0 c l0, no shifting, count surface test with adjacent-or-zero onset (solver defaults)
+    "default": [],
     # opt-in, sixth session: the scheme with which Taylor-Green's pressure converges (it fails still water)
-    "smooth-flow": ['solver.divergence="renormalised"', "solver.mixed_relaxation=0.0",
-                    "solver.dynamic_stabilization=0.0", "solver.shifting=0.2", 'solver.shifting_velocity="taylor"',
-                    'solver.viscous_laplacian="corrected"'],
-    # opt-in, sixth session: damped equation-of-state compressibility, Lobovsky P1 noise under 10%;
-    # seventh session (exp-surf7): no shifting (the one displacement outside the continuity
-    # equation the state form integrates: it made the still column rise and P_e drift 2% in 2 s),
-    # a free surface only next to the last one or to zero pressure (no flags deep in still water),
-    # and the softer alpha 1e-5 / mu_b 100 that still water at l0 0.01 now holds (0.9922 +- 0.31%)
-    "damped-state": ["solver.compressibility=1e-5", 'solver.compressibility_form="state"',
-                     "solver.mixed_relaxation=0.0", 'solver.surface_detection="count"',
-                     'solver.compressibility_start="rest"', "solver.bulk_viscosity=100.0",
-                     "solver.shifting=0.0", 'solver.surface_onset="adjacent_or_zero"'],
+    "smooth-flow": MIXED + ['solver.divergence="renormalised"', "solver.mixed_relaxation=0.0",
+                            "solver.dynamic_stabilization=0.0", "solver.shifting=0.2",
+                            'solver.shifting_velocity="taylor"', 'solver.viscous_laplacian="corrected"'],
 }
 QUIET = ["output.progress=false", "output.animation=false", "output.vtu=false"]
 
@@ -212,9 +211,9 @@ def main(argv=None) -> int:
     spacings = (0.05, 0.04) if a.quick else (0.04, 0.02, 0.01)
     hyd = [hydrostatic(s, x, out, h_end) for s, x in SCHEMES.items()]
     lob = [lobovsky(s, x, out, l_end) for s, x in SCHEMES.items()
-           if s in ("standard", "shifting", "default", "damped-state")]
+           if s in ("standard", "shifting", "previous-default", "default")]
     tg = [taylor_green(s, x, out, spacings, tg_end) for s, x in SCHEMES.items()
-          if s in ("standard", "default", "smooth-flow")]
+          if s in ("standard", "previous-default", "default", "smooth-flow")]
     write_doc(docs, hyd, lob, tg, a.quick)
     print(f"wrote {docs / 'pressure-study-results.md'}")
     return 0
