@@ -145,17 +145,51 @@ def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
     phi[surface] = 0.0
     unknown = np.full(n, -1, np.int64)
     unknown[~surface] = np.arange((~surface).sum())
-    rows_of = np.arange(n, dtype=np.int64)
+    from mpsflow.mps.ppe import BlockRows
+
+    rows = np.arange(n, dtype=np.int64)
     renorm = np.arange(n) % 2 == 0
     every = np.ones(n, bool)
-    r, c, v = op.gradient_renormalised_matrix_coo(pos, *nl.full, re, coef, rows_of, unknown, every, renorm,
-                                                  np.zeros(2))
-    gp = np.zeros(2 * n)
-    np.add.at(gp, r, v * phi[~surface][c])
-    gp = gp.reshape(n, 2)
+    ptr, end, idx = nl.full
+    start = np.concatenate([[0], np.cumsum(end - ptr[:n] + 1)]).astype(np.int64)
+    m = int((~surface).sum())
+    col, val, stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, every, renorm,
+                                               np.zeros(2))
+    G = BlockRows(col, val, start, stop, m)
+    x = phi[~surface]
+    gp = G @ x
     want = op.gradient_renormalised(pos, phi, *nl.full, re, coef, every, renorm, np.zeros(2))
     want += op.gradient(pos, phi, *nl.full, re, coef, every, ~renorm, np.zeros(2), False)
     assert np.abs(gp - want).max() < 1e-9 * np.abs(want).max()
+    # the transpose, the column norms and the CSR form are the same matrix
+    A = G.tocsr()
+    assert np.abs(A @ x - gp.ravel()).max() < 1e-12 * np.abs(gp).max()
+    y = rng.standard_normal((n, 2))
+    assert np.abs(G.rmatvec(y) - A.T @ y.ravel()).max() < 1e-12 * np.abs(A.T @ y.ravel()).max()
+    assert np.abs(G.column_norms2() - np.asarray(A.multiply(A).sum(0)).ravel()).max() < 1e-12 * A.multiply(A).max()
+
+
+def test_damped_least_squares_matches_the_dense_solution():
+    """solve_damped_least_squares: min |G x - b|^2 + d^2 |x - x_ref|^2 against numpy's dense solve."""
+    from mpsflow.mps.ppe import BlockRows, solve_damped_least_squares
+
+    pos, nl, re, coef = _disordered(4)
+    n = len(pos)
+    rng = np.random.default_rng(2)
+    ptr, end, idx = nl.full
+    start = np.concatenate([[0], np.cumsum(end - ptr[:n] + 1)]).astype(np.int64)
+    every = np.ones(n, bool)
+    col, val, stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, np.arange(n, dtype=np.int64), start,
+                                               np.arange(n, dtype=np.int64), every, every, np.zeros(2))
+    G = BlockRows(col, val, start, stop, n)
+    b, x_ref = rng.standard_normal((n, 2)), rng.standard_normal(n)
+    A = G.tocsr().toarray()
+    for d2 in (1e-6, 0.1):
+        d2 = d2 * (A ** 2).sum() / n
+        want = np.linalg.solve(A.T @ A + d2 * np.eye(n), A.T @ b.ravel() + d2 * x_ref)
+        x, it, res = solve_damped_least_squares(G, b, x_ref, d2, 1e-12 * np.linalg.norm(A.T @ b.ravel()), 10 * n)
+        assert 0 < it < 10 * n
+        assert np.linalg.norm(x - want) < 1e-8 * np.linalg.norm(want)
 
 
 def test_dynamic_stabilization_restores_a_close_pair_and_conserves_momentum():

@@ -462,31 +462,27 @@ def divergence_renormalised(pos, u, ptr, end, idx, re, coef, src, dst, period):
     return out
 
 
-@nb.njit(cache=True)
-def gradient_renormalised_matrix_coo(pos, ptr, end, idx, re, coef, rows_of, unknown, src, renorm, period):
-    """The gradient of the velocity correction as a sparse matrix over the unknowns: the
+@nb.njit(cache=True, parallel=True)
+def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period):
+    """The gradient of the velocity correction as a sparse matrix over the unknowns, in blocks: the
     renormalised model (``gradient_renormalised``: L_i times eq 19 with phi^_i = phi_i) on the rows
-    with ``renorm[i]``, the plain eq 19 on the others. <grad P>_i = sum_j G_ij P_j for the particles
-    with rows_of[i] >= 0 (d rows each, from d * rows_of[i]); neighbours with unknown[j] < 0 hold
-    P = 0 (free surface) and add only to the diagonal term. Returns COO triplets (row, col, value)."""
-    n, dim = pos.shape
-    cap = 0
-    for i in range(n):
-        if rows_of[i] >= 0:
-            cap += (end[i] - ptr[i] + 1) * dim
-    r_out = np.empty(cap, np.int64)
-    c_out = np.empty(cap, np.int64)
-    v_out = np.empty(cap)
-    k = 0
-    d = np.empty(dim)
-    lmat = np.empty((dim, dim))
-    for i in range(n):
-        ri = rows_of[i]
-        if ri < 0:
-            continue
+    with ``renorm[i]``, the plain eq 19 on the others. Row r belongs to particle i = rows[r];
+    <grad P>_i = sum_k val[k, :] P[col[k]] over k in [start[r], stop[r]) (``start`` from the
+    caller: each row has room for its neighbour list and its diagonal). Neighbours with
+    unknown[j] < 0 hold P = 0 (free surface) and add only to the diagonal term, stored last.
+    Returns (col, val, stop)."""
+    nr = rows.shape[0]
+    dim = pos.shape[1]
+    cap = start[nr]
+    col = np.zeros(cap, np.int64)
+    val = np.zeros((cap, dim))
+    stop = np.empty(nr, np.int64)
+    for r in nb.prange(nr):
+        i = rows[r]
+        d = np.empty(dim)
+        lmat = np.zeros((dim, dim))
         for a in range(dim):
-            for b in range(dim):
-                lmat[a, b] = 1.0 if a == b else 0.0
+            lmat[a, a] = 1.0
         if renorm[i]:
             m = np.zeros((dim, dim))
             for q in range(ptr[i], end[i]):
@@ -500,6 +496,7 @@ def gradient_renormalised_matrix_coo(pos, ptr, end, idx, re, coef, rows_of, unkn
                 add_moment(m, d, w, r2, coef)
             inverse_small(m, 1e-3, lmat)  # lmat stays I where m is near singular
         diag = np.zeros(dim)
+        k = start[r]
         for q in range(ptr[i], end[i]):
             j = idx[q]
             if not src[j]:
@@ -515,17 +512,86 @@ def gradient_renormalised_matrix_coo(pos, ptr, end, idx, re, coef, rows_of, unkn
                     e += lmat[a, b] * d[b]
                 diag[a] -= f * e
                 if unknown[j] >= 0:
-                    r_out[k] = dim * ri + a
-                    c_out[k] = unknown[j]
-                    v_out[k] = f * e
-                    k += 1
-        if unknown[i] >= 0:
-            for a in range(dim):
-                r_out[k] = dim * ri + a
-                c_out[k] = unknown[i]
-                v_out[k] = diag[a]
+                    val[k, a] = f * e
+            if unknown[j] >= 0:
+                col[k] = unknown[j]
                 k += 1
-    return r_out[:k], c_out[:k], v_out[:k]
+        if unknown[i] >= 0:
+            col[k] = unknown[i]
+            for a in range(dim):
+                val[k, a] = diag[a]
+            k += 1
+        stop[r] = k
+    return col, val, stop
+
+
+@nb.njit(cache=True, parallel=True)
+def blocks_apply(col, val, start, stop, x):
+    """(G x)[r, :] = sum_k val[k, :] x[col[k]]: the block matrix of ``gradient_matrix_blocks``."""
+    nr = stop.shape[0]
+    dim = val.shape[1]
+    out = np.zeros((nr, dim))
+    for r in nb.prange(nr):
+        for k in range(start[r], stop[r]):
+            xc = x[col[k]]
+            for a in range(dim):
+                out[r, a] += val[k, a] * xc
+    return out
+
+
+@nb.njit(cache=True)
+def blocks_transpose(col, start, stop, m):
+    """The entries of each column of a block-row matrix (``gradient_matrix_blocks``), by counting
+    sort: column c's entries are ent[tptr[c]:tptr[c + 1]], in rows trow[...] (row order)."""
+    tptr = np.zeros(m + 1, np.int64)
+    for r in range(stop.shape[0]):
+        for k in range(start[r], stop[r]):
+            tptr[col[k] + 1] += 1
+    for c in range(m):
+        tptr[c + 1] += tptr[c]
+    fill = tptr[:-1].copy()
+    nnz = tptr[m]
+    ent = np.empty(nnz, np.int64)
+    trow = np.empty(nnz, np.int64)
+    for r in range(stop.shape[0]):
+        for k in range(start[r], stop[r]):
+            c = col[k]
+            ent[fill[c]] = k
+            trow[fill[c]] = r
+            fill[c] += 1
+    return tptr, ent, trow
+
+
+@nb.njit(cache=True, parallel=True)
+def blocks_apply_transpose(val, tptr, ent, trow, y):
+    """(G^T y)[c] = sum over column c's entries k (row r) of val[k, :] . y[r, :], with the column
+    lists of ``blocks_transpose`` (a parallel gather)."""
+    m = tptr.shape[0] - 1
+    dim = val.shape[1]
+    out = np.zeros(m)
+    for c in nb.prange(m):
+        s = 0.0
+        for q in range(tptr[c], tptr[c + 1]):
+            k, r = ent[q], trow[q]
+            for a in range(dim):
+                s += val[k, a] * y[r, a]
+        out[c] = s
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def blocks_column_norms2(val, tptr, ent):
+    """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (column lists of ``blocks_transpose``)."""
+    m = tptr.shape[0] - 1
+    out = np.zeros(m)
+    for c in nb.prange(m):
+        s = 0.0
+        for q in range(tptr[c], tptr[c + 1]):
+            k = ent[q]
+            for a in range(val.shape[1]):
+                s += val[k, a] * val[k, a]
+        out[c] = s
+    return out
 
 
 @nb.njit(cache=True, parallel=True)

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..neighbors import min_image
-from .operators import weight_r2
+from .operators import blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_transpose, weight_r2
 
 
 @nb.njit(cache=True, parallel=True)
@@ -974,3 +974,75 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
         res = float(np.linalg.norm(b - A @ x) / max(np.linalg.norm(b), 1e-300))
         return x, count[0], res
     raise ValueError(f"unknown preconditioner {preconditioner!r}; expected one of {PRECONDITIONERS}")
+
+
+# ---------------------------------------------------------------- least squares over block rows
+
+
+class BlockRows:
+    """A sparse matrix of ``dim``-vector rows (the gradient model of ``operators.gradient_matrix_blocks``:
+    one row of dim entries per fluid particle) over m columns, applied without being assembled."""
+
+    def __init__(self, col, val, start, stop, m):
+        self.col, self.val, self.start, self.stop, self.m = col, val, start, stop, m
+        self._t = None
+
+    def _columns(self):
+        if self._t is None:
+            self._t = blocks_transpose(self.col, self.start, self.stop, self.m)
+        return self._t
+
+    def __matmul__(self, x):
+        return blocks_apply(self.col, self.val, self.start, self.stop, x)
+
+    def rmatvec(self, y):
+        return blocks_apply_transpose(self.val, *self._columns(), y)
+
+    def column_norms2(self):
+        return blocks_column_norms2(self.val, *self._columns()[:2])
+
+    def tocsr(self):
+        """The same matrix as scipy CSR, (dim * rows) x m (for tests and inspection)."""
+        nr, dim = self.stop.shape[0], self.val.shape[1]
+        lens = self.stop - self.start[:-1]
+        keep = np.concatenate([np.arange(a, b) for a, b in zip(self.start[:-1], self.stop)]) if nr else \
+            np.zeros(0, np.int64)
+        r = np.repeat(np.arange(nr), lens)
+        rows = (dim * r[:, None] + np.arange(dim)).ravel()
+        cols = np.repeat(self.col[keep], dim)
+        return sp.csr_matrix((self.val[keep].ravel(), (rows, cols)), shape=(dim * nr, self.m))
+
+
+def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=None):
+    """min |G x - b|^2 + damp2 |x - x_ref|^2 by Jacobi-preconditioned CG on the normal equations
+    (G^T G + damp2 I) y = G^T (b - G x_ref), x = x_ref + y, matrix-free (two block products an
+    iteration), from y0 (default 0), stopping at |residual| <= atol. Returns (x, iterations,
+    |residual|); a breakdown (p.Ap = 0) raises ZeroDivisionError as ``solve_spd`` does."""
+    rhs = G.rmatvec(b - G @ x_ref)
+    dinv = 1.0 / (G.column_norms2() + damp2)
+    if y0 is None:
+        y = np.zeros(G.m)
+        r = rhs
+    else:
+        y = y0.copy()
+        r = rhs - G.rmatvec(G @ y) - damp2 * y
+    z = dinv * r
+    p = z.copy()
+    rz = float(r @ z)
+    res = float(np.linalg.norm(r))
+    it = 0
+    while res > atol and it < maxiter:
+        q = G.rmatvec(G @ p) + damp2 * p
+        pq = float(p @ q)
+        if pq == 0.0:
+            raise ZeroDivisionError("p.Ap = 0 in the damped least-squares CG")
+        a = rz / pq
+        y += a * p
+        r = r - a * q
+        res = float(np.linalg.norm(r))
+        z = dinv * r
+        rz_new = float(r @ z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+        it += 1
+    return x_ref + y, it, res

@@ -19,9 +19,9 @@ import numpy as np
 from ..errors import CaseError, SimulationError
 from ..simulation import ParticleSimulation
 from . import operators as op
-from .ppe import anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_spd
+from .ppe import (BlockRows, anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_damped_least_squares,
+                  solve_spd)
 
-REAL_PRESSURE_PRECONDITIONER = "ssor"  # normal equations (not an M-matrix): 82 iterations a step against Jacobi's 172, ic0 breaks down
 REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
 # the rest start's anchor: only the unknowns no fluid row sees stay at the incompressible guess
 # (which reads ~0.90 rho g H at the bottom of a still tank: the start must move away from it)
@@ -307,7 +307,7 @@ class MPSSimulation(ParticleSimulation):
         return f(pos, u, *self._near(), self.re_g, self.grad_coef, self._carries_pressure,
                  self._carries_pressure, self.period)
 
-    def real_pressure(self, pos, dv, dt, x0):
+    def real_pressure(self, pos, dv, dt, x0, guess=None):
         """The next pressure P[n+1] (seed sections 25-26) at the new positions U[n+1].
 
         P[n+1] makes (V[n+1] - V[n])/tau = nu lap V[n] - (1/rho0) grad_{U[n+1]} P[n+1] + g hold,
@@ -315,21 +315,22 @@ class MPSSimulation(ParticleSimulation):
         does for P* (eqs 31-32): -tau lap P[n+1] = rho0 div V', with P[n+1] = 0 on the free surface
         of U[n+1]; the same Laplacian model (eq 18) and matrix as eq 41 (``real_pressure_form =
         "divergence"``), or the least-squares form (``real_pressure_least_squares``, the default).
-        ``x0``: P*, the starting guess (and the least-squares anchor).
+        ``x0``: P*, the starting guess (and the least-squares anchor); ``guess``: the least
+        squares' start for P - P* (see ``real_pressure_least_squares``)).
         """
         ptr, end, idx = self._near(pos)
         t = _time.perf_counter()
         n_new = op.number_density(pos, ptr, end, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
         if self.case.solver.real_pressure_form == "least_squares":
-            return self.real_pressure_least_squares(pos, dv, dt, n_new, x0)
+            return self.real_pressure_least_squares(pos, dv, dt, n_new, x0, guess=guess)
         t = _time.perf_counter()
         div = self.divergence(pos, dv)
         self.timers["operators"] += _time.perf_counter() - t
         # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
         return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
 
-    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref, anchor=None):
+    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref, anchor=None, guess=None):
         """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
         U[n+1], P = 0 on the free surface of U[n+1]: the least-squares solution of the seed's
         modified time-difference N-S equation (section 25, after eq 42; section 26) less eq 42,
@@ -338,42 +339,41 @@ class MPSSimulation(ParticleSimulation):
         <grad P> is the matrix G of the velocity correction's model (``gradient_matrix``), so
         a pressure that the correction reproduces exactly (a linear one with the renormalised
         model) is recovered exactly. Solved as the normal equations
-        (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by preconditioned CG from ``p_ref``
+        (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by Jacobi-preconditioned CG from ``p_ref``,
+        matrix-free (``ppe.solve_damped_least_squares``)
         (P*): delta = ``anchor`` (default ``solver.real_pressure_anchor``) times G's rms column norm holds the
         unknowns no fluid row sees (wall particles out of every fluid particle's reach) at p_ref,
         and damps the modes that G barely sees (the wide stencil's odd-even modes, the wall
         particles' values) towards p_ref. The momentum residual |G P + (rho0/tau) V'| / |(rho0/tau) V'|
-        of p_ref and of P[n+1] is kept in stats ("real_pressure_residual_ref" / "_new")."""
-        import scipy.sparse as sp
-
+        of p_ref and of P[n+1] is kept in stats ("real_pressure_residual_ref" / "_new"). ``guess``
+        (per particle): the CG's start for P - p_ref (the step passes the last step's P[n] - P*[n]:
+        4 fewer iterations of 26 on dam_break_2d); zero by default."""
         s = self.case.solver
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_new)
         unknown_mask, unknown, m = self.number_unknowns(surface)
         G = self.gradient_matrix(pos, unknown, m, surface)
         x_ref = p_ref[unknown_mask]
-        target = -(self.rho0 / dt) * dv[self.fluid].ravel()
-        col2 = np.asarray(G.multiply(G).sum(axis=0)).ravel()
+        target = -(self.rho0 / dt) * dv[self.fluid]
         anchor = s.real_pressure_anchor if anchor is None else anchor
-        damp2 = anchor ** 2 * float(col2.sum()) / max(m, 1)
-        N = (G.T @ G + damp2 * sp.identity(m, format="csr")).tocsr()
-        N.sort_indices()
-        rows = np.repeat(np.arange(m), np.diff(N.indptr))
-        diag_pos = np.flatnonzero(N.indices == rows).astype(np.int64)
-        rhs = G.T @ (target - G @ x_ref)
+        damp2 = anchor ** 2 * float(G.column_norms2().sum()) / max(m, 1)
         self.timers["real_pressure_assembly"] = self.timers.get("real_pressure_assembly", 0.0) + _time.perf_counter() - t
         t = _time.perf_counter()
         # the accuracy of a solve from zero to REAL_PRESSURE_TOLERANCE: relative to G^T b, not to the small rhs
-        rtol = min(0.5, REAL_PRESSURE_TOLERANCE * np.linalg.norm(G.T @ target) / max(np.linalg.norm(rhs), 1e-300))
-        y, it, res = self._solve_spd(N, diag_pos, rhs, np.zeros(m), rtol, s.max_iterations,
-                                     REAL_PRESSURE_PRECONDITIONER)
+        atol = REAL_PRESSURE_TOLERANCE * float(np.linalg.norm(G.rmatvec(target)))
+        try:
+            y0 = None if guess is None else guess[unknown_mask]
+            x, it, res = solve_damped_least_squares(G, target, x_ref, damp2, atol, s.max_iterations, y0)
+        except ZeroDivisionError:
+            raise SimulationError(
+                f"step {self.step_count}, t = {self.time:.6g} s: real-pressure solve broke down (division by "
+                "zero in its CG, usually after the particles blew up); hint: reduce time.courant") from None
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
         bn = max(float(np.linalg.norm(target)), 1e-300)
         self.stats.setdefault("real_pressure_residual_ref", []).append(float(np.linalg.norm(G @ x_ref - target)) / bn)
-        self.stats.setdefault("real_pressure_residual_new", []).append(
-            float(np.linalg.norm(G @ (x_ref + y) - target)) / bn)
+        self.stats.setdefault("real_pressure_residual_new", []).append(float(np.linalg.norm(G @ x - target)) / bn)
         p = np.zeros(self.n)
-        p[unknown_mask] = x_ref + y
+        p[unknown_mask] = x
         if not surface.any():  # no free surface (periodic or closed box): mean fluid pressure = 0
             p[unknown_mask] -= p[self.fluid].mean()
         if s.clamp_negative_pressure:
@@ -382,22 +382,21 @@ class MPSSimulation(ParticleSimulation):
         return p, surface
 
     def gradient_matrix(self, pos, unknown, m, surface):
-        """The velocity correction's gradient model as a sparse (dim * fluid) x m matrix over the
-        pressure unknowns at ``pos``: renormalised off the free-surface layer with
-        ``gradient = "renormalised_interior"``, plain eq 19 elsewhere (the P^ floor is not linear)."""
-        import scipy.sparse as sp
-
+        """The velocity correction's gradient model over the pressure unknowns at ``pos``, one
+        dim-vector row per fluid particle (a ``ppe.BlockRows``): renormalised off the free-surface
+        layer with ``gradient = "renormalised_interior"``, plain eq 19 elsewhere (the P^ floor is
+        not linear)."""
         ptr, end, idx = self._near()
-        nf = int(self.fluid.sum())
-        rows_of = np.full(self.n, -1, np.int64)
-        rows_of[self.fluid] = np.arange(nf)
+        rows = np.flatnonzero(self.fluid)
+        start = np.zeros(len(rows) + 1, np.int64)
+        np.cumsum(end[rows] - ptr[rows] + 1, out=start[1:])
         if self.case.solver.gradient == "renormalised_interior":
             renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period)
         else:
             renorm = np.zeros(self.n, np.bool_)
-        r, c, v = op.gradient_renormalised_matrix_coo(pos, ptr, end, idx, self.re_g, self.grad_coef, rows_of, unknown,
-                                                      self._carries_pressure, renorm, self.period)
-        return sp.csr_matrix((v, (r, c)), shape=(self.dim * nf, m))
+        col, val, stop = op.gradient_matrix_blocks(pos, ptr, end, idx, self.re_g, self.grad_coef, rows, start,
+                                                   unknown, self._carries_pressure, renorm, self.period)
+        return BlockRows(col, val, start, stop, m)
 
     def correction(self, pos, p, dt, surface=None):
         """Velocity modifier V' = -(tau/rho0) <grad P*>_{U*} (eqs 26, 31). Gradient model by
@@ -535,6 +534,7 @@ class MPSSimulation(ParticleSimulation):
             self.shift(pos, vel, e)
         self.walls.apply(pos, vel, f)
         self.pos, self.vel = pos, vel
+        last_difference = self.pressure - self.pressure_temporal  # P[n] - P*[n]: the least squares' start
         self.pressure_temporal = p
         if s.compressibility_form == "state":
             self.update_elastic_pressure(p, surface, dt)
@@ -542,7 +542,7 @@ class MPSSimulation(ParticleSimulation):
         self.free_surface = surface
         if s.real_pressure:
             # from (and, for the least-squares form, anchored at) P*, the nearest known field
-            self.pressure, self.free_surface = self.real_pressure(pos, dv, dt, p)
+            self.pressure, self.free_surface = self.real_pressure(pos, dv, dt, p, last_difference)
         else:
             self.pressure = p
         self.time += dt
