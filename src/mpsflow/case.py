@@ -183,10 +183,11 @@ class Solver(_Section):
     shifting_near_boundary: float | None = Field(default=None, ge=0, le=1.0)
     # strain-adaptive shifting: each fluid particle is shifted with A_i = shifting + shifting_strain
     # tau |S_i| (S the symmetric part of the renormalised velocity gradient, Frobenius norm; tau |S|
-    # is the lattice's strain per step); 0 = off (the default). Taylor-Green strains the lattice by
-    # up to 5% a step (l0 0.04) and needs A ~ 0.2 there without dynamic stabilisation, while still
-    # water (tau |S| ~ 1e-3) does not survive A = 0.1 (+-9.3%) or 0.2 (+-62%); 3 gives A ~ 0.2 at
-    # TG's stagnation points at l0 0.04 and ~0.02 in still water (docs/pressure-study.md, seventh session)
+    # is the lattice's strain per step; with shifting = 0 the strain term alone); 0 = off (the
+    # default). Taylor-Green strains the lattice by up to 5% a step (l0 0.04) and needs A ~ 0.2
+    # there without dynamic stabilisation, while still water (tau |S| ~ 1e-3) does not survive
+    # A = 0.1 (+-9.3%) or 0.2 (+-62%); 3 gives A ~ 0.2 at TG's stagnation points at l0 0.04 and
+    # ~0.02 in still water (docs/pressure-study.md, seventh session)
     shifting_strain: float = Field(default=0.0, ge=0, le=100.0)
     # velocity of a shifted particle: "none" (it keeps its velocity, the default) or "taylor": the
     # velocity field at the shifted position, u_i + (dr_i . <grad>) u_i (first-order Taylor step,
@@ -221,6 +222,29 @@ class Solver(_Section):
     # where the stabilisation acts: "after_correction" (after eq 25, Tsuruta et al.) or
     # "before_ppe" (on V*, U*, so that eq 41's source includes its velocity)
     dynamic_stabilization_stage: Literal["after_correction", "before_ppe"] = "after_correction"
+    # what a close pair's deficit is measured against: "lattice" (the default: every pair closer
+    # than dynamic_stabilization l0 is a lattice defect) or "affine": each pair's kick is weighted
+    # by the fraction of its relative velocity that the local smooth flow does not explain,
+    # phi = |v_ij - G r_ij| / (|v_ij| + |G r_ij|), G the pair's mean renormalised velocity gradient
+    # (operators.dynamic_stabilization_affine): silent in a linear flow on a strained lattice,
+    # the "lattice" kick where the velocity gradient vanishes (still water); "affine_approach":
+    # the kick capped by the pair's non-affine approach speed (no push of a pair at rest).
+    # Measured with the sound-speed damped-state overrides (CAND, docs/pressure-study.md, eighth
+    # session): "affine" leaves still water as it was (hydrostatic_2d l0 0.01, 1-2 s: 0.9918 +-
+    # 0.31%, "lattice" 0.9915 +- 0.32%; mean phi 0.62 there) but alone does not hold Taylor-Green
+    # (no shifting: L1_p 12 at l0 0.04, blow-up at 0.02). With shifting_strain 3 (shifting 0),
+    # renormalised divergence, Taylor shifting velocity and the corrected viscous Laplacian,
+    # Taylor-Green's L1_p falls monotonically, 0.242 / 0.170 / 0.099 at l0 0.04 / 0.02 / 0.01 (decay
+    # +0.9 / +2.2 / +0.2%; "lattice" 0.608 at 0.04, DS off 0.105 / 0.102 / 0.102), and still water
+    # reads 1.0000 +- 0.90% (those pieces with "lattice": 0.9999 +- 0.81%); Lobovsky P1 2.42 / 5.89
+    # / 0.806 / 10.6% (first peak and noise outside their bands). "affine_approach" fails still
+    # water (+-11.5%): the square lattice needs the push. Opt-in, not a default
+    dynamic_stabilization_reference: Literal["lattice", "affine", "affine_approach"] = "lattice"
+    # the "affine" reference's weight is phi^power: a power above 1 sharpens the switch between
+    # the smooth flow's lattice-scale noise (mean phi 0.2 in Taylor-Green at l0 0.04) and a lattice
+    # defect. Measured (same scheme as above): power 2 gives TG 0.325 / 0.095 / 0.080 but still
+    # water +-1.08%; power 3 and 4 blow up TG at l0 0.04 (0.082 and 0.103 at 0.02)
+    dynamic_stabilization_affine_power: float = Field(default=1.0, ge=1.0, le=8.0)
     # 1/Pa, or "sound_speed": alpha = 1/(rho0 c^2) with c = sound_speed_factor * max(sqrt(g H), U0),
     # H the initial fluid's extent along gravity and U0 its largest initial speed (a sound speed
     # scaled with the flow, as weakly-compressible SPH chooses c0 = 10 U; see sound_speed_factor)

@@ -727,3 +727,93 @@ def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, peri
                 vel[i, a] += du[i, a]
                 pos[i, a] += du[i, a] * dt
     return hits.sum()
+
+
+@nb.njit(cache=True, parallel=True)
+def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0,
+                                 power=1.0, approach=False):
+    """Strain-aware (non-affine) dynamic stabilisation: ``dynamic_stabilization``'s pair kick,
+    weighted by the fraction of the pair's relative velocity that the smooth flow does not explain,
+
+        du_i = -sum_j m_j/(m_i + m_j) phi_ij (dist - r_ij)/dt e_ij,
+        phi_ij = (|v_ij - G_ij r_ij| / (|v_ij| + |G_ij r_ij|))^power  in [0, 1]  (1 where both vanish),
+
+    v_ij = v_j - v_i, r_ij = r_j - r_i, G_ij = (G_i + G_j)/2 the pair's mean velocity gradient
+    (``grad[i, a, b]`` = d v_a / d x_b, the renormalised gradient, exact for a linear field on any
+    arrangement, given on the ``graded`` particles; G_i alone against a j without one, a wall).
+    The trapezoid G_ij makes G_ij r_ij the relative velocity of a smooth field to O(r^3).
+
+    Properties: in a linear flow (v = G x + c, rigid rotation included) on any arrangement, a
+    strained lattice in particular, phi = 0 to rounding and the stabilisation is silent however
+    close the pairs are (their deficit is the flow's strain, not a lattice defect); where the
+    velocity gradient vanishes (v_ij = 0, or G = 0 with v_ij != 0) phi = 1 and the kick is
+    ``dynamic_stabilization``'s exactly. In a smooth flow phi ~ l0^2 |grad^3 v| / |grad v| plus
+    the velocity's lattice-scale noise, so the effective strength falls under refinement
+    (measured, docs/pressure-study.md eighth session: mean phi 0.21 / 0.19 / 0.12 in Taylor-Green
+    at l0 0.04 / 0.02 / 0.01, 0.62 in still water). A ``power`` above 1 sharpens the switch (phi^power).
+    phi_ij = phi_ji: momentum is conserved between moving particles. Jacobi-style;
+    positions move by dt du. Returns (number of pairs within dist, sum of their phi).
+
+    With ``approach`` the kick is instead capped by the pair's non-affine approach speed,
+    a = -(v_ij - G_ij r_ij) . e_ij (0 if the non-affine motion separates the pair):
+    the pair's relative velocity along e_ij rises by min(a, strength (dist - r_ij)/dt), shared
+    as above; phi then reports min(a, .) / (strength (dist - r_ij)/dt). It only removes the
+    non-affine approach of a close pair, so it cannot feed the non-affine motion it answers; a
+    pair at rest (or moving affinely) is not pushed (measured: still water then fails, +-11.5%:
+    the square lattice needs the push)."""
+    n, dim = pos.shape
+    du = np.zeros((n, dim))
+    hits = np.zeros(n, np.int64)
+    wsum = np.zeros(n)
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        e = np.empty(dim)
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
+            if not moving[i]:
+                continue
+            for q in range(ptr[i], end[i]):
+                j = idx[q]
+                if not (moving[j] or solid[j]):
+                    continue
+                r = close_separation(pos, i, j, period, dist, e)
+                if r == 0.0:
+                    continue
+                both = graded[j]
+                num2 = 0.0
+                vr2 = 0.0
+                gr2 = 0.0
+                for a in range(dim):
+                    gr = 0.0
+                    for b in range(dim):
+                        gab = 0.5 * (grad[i, a, b] + grad[j, a, b]) if both else grad[i, a, b]
+                        gr += gab * e[b]
+                    vr = vel[j, a] - vel[i, a]
+                    num2 += (vr - gr) * (vr - gr)
+                    vr2 += vr * vr
+                    gr2 += gr * gr
+                if approach:
+                    wn = 0.0  # (v_ij - G_ij r_ij) . e_ij |r_ij|
+                    for a in range(dim):
+                        gr = 0.0
+                        for b in range(dim):
+                            gab = 0.5 * (grad[i, a, b] + grad[j, a, b]) if both else grad[i, a, b]
+                            gr += gab * e[b]
+                        wn += (vel[j, a] - vel[i, a] - gr) * e[a]
+                    kick = strength * (dist - r) / dt
+                    cap = -wn / r
+                    phi = min(cap, kick) / kick if cap > 0.0 else 0.0
+                else:
+                    den = np.sqrt(vr2) + np.sqrt(gr2)
+                    phi = min(1.0, np.sqrt(num2) / den) ** power if den > 0.0 else 1.0
+                f = strength * (0.5 if moving[j] else 1.0) * phi * (dist - r) / dt / r
+                for a in range(dim):
+                    du[i, a] -= f * e[a]
+                hits[i] += 1
+                wsum[i] += phi
+    for i in nb.prange(n):
+        if moving[i]:
+            for a in range(dim):
+                vel[i, a] += du[i, a]
+                pos[i, a] += du[i, a] * dt
+    return hits.sum(), wsum.sum()

@@ -420,14 +420,19 @@ class MPSSimulation(ParticleSimulation):
         """tau |S_i|_F on the fluid particles at ``pos``: the strain of one step, S the symmetric part
         of the renormalised velocity gradient (``gradient_renormalised``, the moment-corrected form of
         the seed's eq 19; wall particles enter with their own velocity). Zero off the fluid."""
-        ptr, end, idx = self._near(pos)
-        f = self.fluid
+        G = self.velocity_gradient(pos, vel, *self._near(pos))
+        S = 0.5 * (G + G.transpose(0, 2, 1))
+        return dt * np.sqrt((S ** 2).sum(axis=(1, 2)))
+
+    def velocity_gradient(self, pos, vel, ptr, end, idx):
+        """G[i, a, b] = d v_a / d x_b on the fluid particles at ``pos``: the renormalised gradient
+        (``gradient_renormalised``, exact for a linear field; wall particles enter with their own
+        velocity), over the short list (ptr, end, idx). Zero off the fluid."""
         G = np.zeros((self.n, self.dim, self.dim))
         for a in range(self.dim):
             G[:, a, :] = op.gradient_renormalised(pos, np.ascontiguousarray(vel[:, a]), ptr, end, idx, self.re_g,
-                                                  self.grad_coef, self._carries_pressure, f, self.period)
-        S = 0.5 * (G + G.transpose(0, 2, 1))
-        return dt * np.sqrt((S ** 2).sum(axis=(1, 2)))
+                                                  self.grad_coef, self._carries_pressure, self.fluid, self.period)
+        return G
 
     def shift(self, pos, vel, e=None):
         """Particle shifting (Fickian, Lind et al. 2012 in number-density form): move each fluid
@@ -479,7 +484,10 @@ class MPSSimulation(ParticleSimulation):
         collisions), so that eq 41's source sees the stabilisation's velocity and the pressure
         answers its divergence in the same step instead of the next one. With
         ``dynamic_stabilization_layer`` only the fluid within that many l0 of a wall, dummy or
-        free-surface particle (``surface``, the free surface of eq 41's solve) is moved."""
+        free-surface particle (``surface``, the free surface of eq 41's solve) is moved. With
+        ``dynamic_stabilization_reference = "affine"`` each pair's kick is weighted by the non-affine
+        fraction of its relative velocity (``operators.dynamic_stabilization_affine``): silent in a
+        linear flow on a strained lattice, today's kick where the velocity gradient vanishes."""
         s = self.case.solver
         t = _time.perf_counter()
         moving, solid = self.fluid, self._carries_pressure | self.dummy
@@ -491,9 +499,19 @@ class MPSSimulation(ParticleSimulation):
             near = op.near_mask(pos, *self.nlist.full, s.dynamic_stabilization_layer * self.l0,
                                 marked, self.fluid, self.period)
             moving = self.fluid & near
-        self.stats["ds_pairs"] += int(op.dynamic_stabilization(
-            pos, vel, ptr, end, idx, s.dynamic_stabilization * self.l0, moving, solid, dt,
-            self.period, s.dynamic_stabilization_strength))
+        if s.dynamic_stabilization_reference in ("affine", "affine_approach"):
+            # only the part of a close pair's relative velocity that the smooth flow does not explain
+            grad = self.velocity_gradient(pos, vel, ptr, end, idx)
+            hits, weight = op.dynamic_stabilization_affine(
+                pos, vel, grad, self.fluid, ptr, end, idx, s.dynamic_stabilization * self.l0, moving, solid, dt,
+                self.period, s.dynamic_stabilization_strength, s.dynamic_stabilization_affine_power,
+                s.dynamic_stabilization_reference == "affine_approach")
+            self.stats["ds_pairs"] += int(hits)
+            self.stats["ds_weight"] = self.stats.get("ds_weight", 0.0) + float(weight)
+        else:
+            self.stats["ds_pairs"] += int(op.dynamic_stabilization(
+                pos, vel, ptr, end, idx, s.dynamic_stabilization * self.l0, moving, solid, dt,
+                self.period, s.dynamic_stabilization_strength))
         self.timers["operators"] += _time.perf_counter() - t
 
     # ------------------------------------------------------------------ the step
@@ -522,11 +540,11 @@ class MPSSimulation(ParticleSimulation):
         dv[~f] = 0.0
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
-        e = self.strain(pos, vel, dt) if s.shifting_strain > 0 and s.shifting > 0 else None
+        e = self.strain(pos, vel, dt) if s.shifting_strain > 0 else None
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
             ptr, end, idx = self._near(pos)
             self.stabilize(pos, vel, dt, ptr, end, idx, surface)
-        if s.shifting > 0:
+        if s.shifting > 0 or s.shifting_strain > 0:  # shifting 0 + shifting_strain: A_i = shifting_strain tau |S_i|
             # strain of the step at U[n+1] before the stabilisation (as the experiments measured it)
             self.shift(pos, vel, e)
         self.walls.apply(pos, vel, f)
@@ -571,6 +589,8 @@ class MPSSimulation(ParticleSimulation):
             "negative_pressure_clamped": self.stats["negative_clamped"],
             "collisions": self.stats["collisions"],
             "dynamic_stabilization_pairs": self.stats["ds_pairs"],  # pair corrections summed over the steps
+            # with the "affine" reference: the pairs' non-affine weights phi summed over the steps
+            "dynamic_stabilization_weight": self.stats.get("ds_weight", float(self.stats["ds_pairs"])),
             "floating_clusters_anchored": self.stats["floating_clusters"],
             "n0": self.n0, "n0_laplacian": self.n0_l, "lambda": self.lam,
             "compressibility": self.alpha, "bulk_viscosity": self.mu_b, "sound_speed": self.sound_speed,
