@@ -150,3 +150,21 @@ def test_solver_option_is_the_lattice_form_in_still_water():
         out.append((pos, vel, sim.stats["ds_pairs"]))
     assert out[0][2] == out[1][2] > 100
     assert np.array_equal(out[0][0], out[1][0]) and np.array_equal(out[0][1], out[1][1])
+
+
+def test_closing_part_spares_a_pair_that_separates():
+    """``dynamic_stabilization_affine_part = "closing"``: a close pair whose non-affine motion sets
+    it apart is not kicked; approaching, it gets a kick (of the approaching fraction)."""
+    pos = np.array([[0.0, 0.0], [0.8 * L0, 0.0]])
+    every = np.ones(2, bool)
+    nl = _nlist(pos, 2.1 * L0)
+    grad = np.zeros((2, 2, 2))
+    grad[:] = [[0.4, 0.1], [-0.3, -0.4]]
+    base = pos @ grad[0].T
+    for sign, kicked in [(1.0, False), (-1.0, True)]:
+        vel = base.copy()
+        vel[1, 0] += sign * 0.05
+        v = vel.copy()
+        op.dynamic_stabilization_affine(pos.copy(), v, grad, every, *nl.full, DIST, every, ~every, DT, np.zeros(2), 0.3,
+                                        1.0, False, True)
+        assert (np.abs(v - vel).max() > 0) == kicked

@@ -237,14 +237,22 @@ class Solver(_Section):
     # Taylor-Green's L1_p falls monotonically, 0.242 / 0.170 / 0.099 at l0 0.04 / 0.02 / 0.01 (decay
     # +0.9 / +2.2 / +0.2%; "lattice" 0.608 at 0.04, DS off 0.105 / 0.102 / 0.102), and still water
     # reads 1.0000 +- 0.90% (those pieces with "lattice": 0.9999 +- 0.81%); Lobovsky P1 2.42 / 5.89
-    # / 0.806 / 10.6% (first peak and noise outside their bands). "affine_approach" fails still
-    # water (+-11.5%): the square lattice needs the push. Opt-in, not a default
+    # / 0.806 / 10.6% (first peak and noise outside their bands; "affine" alone 2.49 / 4.23 / 0.832
+    # / 12.8%, CAND 2.49 / 3.56 / 0.825 / 7.3%). The TG monotonicity rests on CAND's compressibility
+    # floor (DS off 0.105 / 0.102 / 0.102): with sound_speed_factor 20 the same scheme gives 0.227 /
+    # 0.061 / 0.086. "affine_approach" fails still water (+-11.5%): the square lattice needs the
+    # push. Opt-in, not a default
     dynamic_stabilization_reference: Literal["lattice", "affine", "affine_approach"] = "lattice"
     # the "affine" reference's weight is phi^power: a power above 1 sharpens the switch between
     # the smooth flow's lattice-scale noise (mean phi 0.2 in Taylor-Green at l0 0.04) and a lattice
     # defect. Measured (same scheme as above): power 2 gives TG 0.325 / 0.095 / 0.080 but still
     # water +-1.08%; power 3 and 4 blow up TG at l0 0.04 (0.082 and 0.103 at 0.02)
     dynamic_stabilization_affine_power: float = Field(default=1.0, ge=1.0, le=8.0)
+    # the "affine" reference's weight counts the whole non-affine relative velocity ("full") or
+    # only its approaching part along the pair ("closing": a pair set apart by the kick before is
+    # not kicked again). Measured (CAND + the pieces above): TG 0.0878 / 0.0962 / 0.0924 (phi
+    # 0.01-0.04, DS nearly off; not monotone), still water +-30% (the lattice goes after 1 s)
+    dynamic_stabilization_affine_part: Literal["full", "closing"] = "full"
     # 1/Pa, or "sound_speed": alpha = 1/(rho0 c^2) with c = sound_speed_factor * max(sqrt(g H), U0),
     # H the initial fluid's extent along gravity and U0 its largest initial speed (a sound speed
     # scaled with the flow, as weakly-compressible SPH chooses c0 = 10 U; see sound_speed_factor)

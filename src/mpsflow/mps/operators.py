@@ -731,7 +731,7 @@ def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, peri
 
 @nb.njit(cache=True, parallel=True)
 def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0,
-                                 power=1.0, approach=False):
+                                 power=1.0, approach=False, closing=False):
     """Strain-aware (non-affine) dynamic stabilisation: ``dynamic_stabilization``'s pair kick,
     weighted by the fraction of the pair's relative velocity that the smooth flow does not explain,
 
@@ -753,6 +753,10 @@ def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, mo
     at l0 0.04 / 0.02 / 0.01, 0.62 in still water). A ``power`` above 1 sharpens the switch (phi^power).
     phi_ij = phi_ji: momentum is conserved between moving particles. Jacobi-style;
     positions move by dt du. Returns (number of pairs within dist, sum of their phi).
+
+    With ``closing`` only the approaching part of the non-affine relative velocity counts,
+    phi_ij = (max(0, -(v_ij - G_ij r_ij) . e_ij) / (|v_ij| + |G_ij r_ij|))^power (1 where the
+    denominator vanishes): a pair that the kick of the step before set apart is not kicked again.
 
     With ``approach`` the kick is instead capped by the pair's non-affine approach speed,
     a = -(v_ij - G_ij r_ij) . e_ij (0 if the non-affine motion separates the pair):
@@ -805,7 +809,17 @@ def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, mo
                     phi = min(cap, kick) / kick if cap > 0.0 else 0.0
                 else:
                     den = np.sqrt(vr2) + np.sqrt(gr2)
-                    phi = min(1.0, np.sqrt(num2) / den) ** power if den > 0.0 else 1.0
+                    if closing and den > 0.0:
+                        wn = 0.0
+                        for a in range(dim):
+                            gr = 0.0
+                            for b in range(dim):
+                                gab = 0.5 * (grad[i, a, b] + grad[j, a, b]) if both else grad[i, a, b]
+                                gr += gab * e[b]
+                            wn += (vel[j, a] - vel[i, a] - gr) * e[a]
+                        phi = min(1.0, max(0.0, -wn / r) / den) ** power
+                    else:
+                        phi = min(1.0, np.sqrt(num2) / den) ** power if den > 0.0 else 1.0
                 f = strength * (0.5 if moving[j] else 1.0) * phi * (dist - r) / dt / r
                 for a in range(dim):
                     du[i, a] -= f * e[a]

@@ -505,7 +505,8 @@ class MPSSimulation(ParticleSimulation):
             hits, weight = op.dynamic_stabilization_affine(
                 pos, vel, grad, self.fluid, ptr, end, idx, s.dynamic_stabilization * self.l0, moving, solid, dt,
                 self.period, s.dynamic_stabilization_strength, s.dynamic_stabilization_affine_power,
-                s.dynamic_stabilization_reference == "affine_approach")
+                s.dynamic_stabilization_reference == "affine_approach",
+                s.dynamic_stabilization_affine_part == "closing")
             self.stats["ds_pairs"] += int(hits)
             self.stats["ds_weight"] = self.stats.get("ds_weight", 0.0) + float(weight)
         else:
