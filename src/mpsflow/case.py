@@ -238,7 +238,8 @@ class Solver(_Section):
     # +0.9 / +2.2 / +0.2%; "lattice" 0.608 at 0.04, DS off 0.105 / 0.102 / 0.102), and still water
     # reads 1.0000 +- 0.90% (those pieces with "lattice": 0.9999 +- 0.81%); Lobovsky P1 2.42 / 5.89
     # / 0.806 / 10.6% (first peak and noise outside their bands; "affine" alone 2.49 / 4.23 / 0.832
-    # / 12.8%, CAND 2.49 / 3.56 / 0.825 / 7.3%). The TG monotonicity rests on CAND's compressibility
+    # / 12.8%, CAND 2.49 / 3.56 / 0.825 / 7.3%, "lattice" with those pieces 2.51 / 3.29 / 0.755 /
+    # 7.8%: the weaker DS costs the dam break). The TG monotonicity rests on CAND's compressibility
     # floor (DS off 0.105 / 0.102 / 0.102): with sound_speed_factor 20 the same scheme gives 0.227 /
     # 0.061 / 0.086. "affine_approach" fails still water (+-11.5%): the square lattice needs the
     # push. Opt-in, not a default
