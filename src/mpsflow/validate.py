@@ -67,7 +67,8 @@ def main(argv=None) -> int:
     text = f"""# Validation of the MPS foundation
 
 Measured by `make validate` on {today}, {platform.machine()} ({platform.processor() or 'cpu'}), 2 cores.
-Standard MPS (Koshizuka & Oka 1996) with the defaults of `[solver]`; reported pressure is P* (seed eq 41).
+MPS with the default scheme of `[solver]` (docs/pressure-study.md); the reported pressure is the real pressure P[n+1]
+(seed sections 25-26; P*, eq 41, is the field `pressure_temporal`).
 
 ## hydrostatic_2d (still water H = 0.5 m, l0 = 0.01 m, 2500 fluid particles, 2 s)
 

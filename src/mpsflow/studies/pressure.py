@@ -29,7 +29,8 @@ from ..validation import impact_metrics, lobovsky_pressure
 # compressibility 0.45e-9 1/Pa, shifting 0.02, surface by number density alone
 MIXED = ["solver.compressibility=0.45e-9", 'solver.compressibility_form="absorbing"',
          'solver.compressibility_start="incompressible"', "solver.bulk_viscosity=0.0", "solver.mixed_relaxation=0.1",
-         "solver.shifting=0.02", 'solver.surface_detection="number_density"', 'solver.surface_onset="anywhere"']
+         "solver.shifting=0.02", 'solver.surface_detection="number_density"', 'solver.surface_onset="anywhere"',
+         "solver.real_pressure=false"]
 # Koshizuka & Oka's scheme: number-density source, eq 19 with the P^ floor, no stabilisation
 KO = MIXED + ['solver.source="number_density"', 'solver.gradient="min"', "solver.dynamic_stabilization=0.0"]
 SCHEMES = {
@@ -43,6 +44,8 @@ SCHEMES = {
     # since the eighth session: the damped equation of state at c = 5.83 sqrt(gH), mu_b = 1.67
     # rho0 c l0, no shifting, count surface test with adjacent-or-zero onset (solver defaults)
     "default": [],
+    # the default reporting P* instead of P[n+1]: what the real pressure contributes
+    "default-pstar": ["solver.real_pressure=false"],
     # opt-in, sixth session: the scheme with which Taylor-Green's pressure converges (it fails still water)
     "smooth-flow": MIXED + ['solver.divergence="renormalised"', "solver.mixed_relaxation=0.0",
                             "solver.dynamic_stabilization=0.0", "solver.shifting=0.2",
@@ -211,7 +214,7 @@ def main(argv=None) -> int:
     spacings = (0.05, 0.04) if a.quick else (0.04, 0.02, 0.01)
     hyd = [hydrostatic(s, x, out, h_end) for s, x in SCHEMES.items()]
     lob = [lobovsky(s, x, out, l_end) for s, x in SCHEMES.items()
-           if s in ("standard", "shifting", "previous-default", "default")]
+           if s in ("standard", "shifting", "previous-default", "default", "default-pstar")]
     tg = [taylor_green(s, x, out, spacings, tg_end) for s, x in SCHEMES.items()
           if s in ("standard", "previous-default", "default", "smooth-flow")]
     write_doc(docs, hyd, lob, tg, a.quick)
