@@ -339,10 +339,9 @@ class MPSSimulation(ParticleSimulation):
         <grad P> is the matrix G of the velocity correction's model (``gradient_matrix``), so
         a pressure that the correction reproduces exactly (a linear one with the renormalised
         model) is recovered exactly. Solved as the normal equations
-        (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by Jacobi-preconditioned CG from ``p_ref``,
-        matrix-free (``ppe.solve_damped_least_squares``)
-        (P*): delta = ``anchor`` (default ``solver.real_pressure_anchor``) times G's rms column norm holds the
-        unknowns no fluid row sees (wall particles out of every fluid particle's reach) at p_ref,
+        (G^T G + delta^2 I)(P - p_ref) = G^T (b - G p_ref) by Jacobi-preconditioned CG, matrix-free
+        (``ppe.solve_damped_least_squares``), p_ref = P*. delta = ``anchor`` (default
+        ``solver.real_pressure_anchor``) times G's rms column norm holds the unknowns no fluid row sees (wall particles out of every fluid particle's reach) at p_ref,
         and damps the modes that G barely sees (the wide stencil's odd-even modes, the wall
         particles' values) towards p_ref. The momentum residual |G P + (rho0/tau) V'| / |(rho0/tau) V'|
         of p_ref and of P[n+1] is kept in stats ("real_pressure_residual_ref" / "_new"). ``guess``
