@@ -140,16 +140,16 @@ class MPSSimulation(ParticleSimulation):
         self.timers["operators"] += _time.perf_counter() - t
         return self.rho0 / jac
 
-    def _solve_spd(self, A, diag_pos, b, x0, rtol, maxiter, preconditioner, **kw):
-        """``ppe.solve_spd``, with a breakdown (CG dividing by zero: the matrix is no longer
-        positive definite, usually after the particles blew up) as a SimulationError."""
+    def _without_breakdown(self, solve, what, *args, **kw):
+        """``solve(*args, **kw)`` with a breakdown (CG dividing by zero: the matrix is no longer
+        positive definite, usually after the particles blew up) as a SimulationError naming ``what``."""
         try:
-            return solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner, **kw)
+            return solve(*args, **kw)
         except ZeroDivisionError:
             raise SimulationError(
-                f"step {self.step_count}, t = {self.time:.6g} s: pressure solve broke down (division by zero in "
-                f"the {preconditioner} preconditioned CG: the matrix is no longer positive definite, usually "
-                "after the particles blew up); hint: reduce time.courant") from None
+                f"step {self.step_count}, t = {self.time:.6g} s: {what} broke down (division by zero in its CG: "
+                "the matrix is no longer positive definite, usually after the particles blew up); "
+                "hint: reduce time.courant") from None
 
     def solve_poisson(self, pos, dt, n_star, rhs, x0, counter):
         """Solve tau^2 (2d/(lambda n0)) sum_j w_ij (P_i - P_j) + alpha rho0 P_i = rhs_i (eq 41's
@@ -175,8 +175,9 @@ class MPSSimulation(ParticleSimulation):
             b = b - b.mean()
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
-        x, it, res = self._solve_spd(A, diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
-                                     s.preconditioner, pos=pos[unknown_mask], spacing=self.l0)
+        x, it, res = self._without_breakdown(solve_spd, "pressure solve", A,
+                                             diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
+                                             s.preconditioner, pos=pos[unknown_mask], spacing=self.l0)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(
@@ -360,13 +361,9 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         # the accuracy of a solve from zero to REAL_PRESSURE_TOLERANCE: relative to G^T b, not to the small rhs
         atol = REAL_PRESSURE_TOLERANCE * float(np.linalg.norm(G.rmatvec(target)))
-        try:
-            y0 = None if guess is None else guess[unknown_mask]
-            x, it, res = solve_damped_least_squares(G, target, x_ref, damp2, atol, s.max_iterations, y0)
-        except ZeroDivisionError:
-            raise SimulationError(
-                f"step {self.step_count}, t = {self.time:.6g} s: real-pressure solve broke down (division by "
-                "zero in its CG, usually after the particles blew up); hint: reduce time.courant") from None
+        y0 = None if guess is None else guess[unknown_mask]
+        x, it, res = self._without_breakdown(solve_damped_least_squares, "real-pressure solve", G, target, x_ref,
+                                             damp2, atol, s.max_iterations, y0)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
         bn = max(float(np.linalg.norm(target)), 1e-300)
         self.stats.setdefault("real_pressure_residual_ref", []).append(float(np.linalg.norm(G @ x_ref - target)) / bn)
