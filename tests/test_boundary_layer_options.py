@@ -107,3 +107,21 @@ def test_strain_of_a_linear_flow_is_exact_off_the_lattice():
     inner = f & (pos[:, 1] < 0.5 - 4 * l0)
     assert inner.sum() > 400
     np.testing.assert_allclose(e[inner], dt * math.sqrt(2) * a, rtol=1e-9)
+
+
+def test_neumann_wall_rows_hold_still_water():
+    """solver.wall_pressure = "neumann" (wall rows dP/dn = rho0 g.n) with the default equation-of-
+    state form: the bottom probe reads rho g H. (Its kernel had lost its weight function, and the
+    state form's diagonal pulled the wall pressure to 0.37 rho g H: ninth session.)"""
+    case = mpsflow.load_case("hydrostatic_2d", ["particles.spacing=0.02", "time.end=0.4", 'solver.wall_pressure="neumann"',
+                                                "output.progress=false", "output.vtu=false", "output.animation=false"])
+    sim = make_simulation(case)
+    reads = []
+    while sim.time < 0.4 - 1e-9:
+        sim.step(sim.stable_dt())
+        if sim.time > 0.2:
+            reads.append(sim.probe_values()["bottom"] / (1000.0 * 9.81 * 0.5))
+    reads = np.array(reads)
+    print(f"\nneumann wall rows: bottom {reads.mean():.4f} +- {100 * reads.std():.2f}% rho g H (0.2-0.4 s)")
+    assert abs(reads.mean() - 1.0) < 0.03
+    assert reads.std() < 0.03

@@ -121,7 +121,7 @@ def neumann_wall_source(pos, ptr, end, idx, re, unknown, dirichlet, rows, period
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
                 gd -= rho0_g[a] * d  # rho0 g.(r_i - r_j)
-            w = weight(np.sqrt(r2), re)
+            w = weight_r2(r2, re)
             if w == 0.0:
                 continue
             s += coef * w * gd

@@ -161,15 +161,19 @@ class MPSSimulation(ParticleSimulation):
         unknown_mask, unknown, m = self.number_unknowns(surface)
         ptr, end, idx = self.nlist.full
         coef = dt * dt * self.lap_coef
+        diag_add = self.compressibility(dt) * self.rho0
         A, diag_pos, anchored = assemble_ppe(pos, ptr, end, idx, self.re_l, unknown, surface, self.period,
-                                             coef, self.compressibility(dt) * self.rho0, m)
+                                             coef, diag_add, m)
         self.stats["floating_clusters"] += anchor_floating_clusters(
             A, diag_pos, anchored, n_star[unknown_mask], coef * op_weight_l0(self.re_l, self.l0))
         if s.wall_pressure == "neumann":  # wall rows: dP/dn = rho0 g.n instead of the source
             rhs = rhs.copy()
             rows = self.wall & unknown_mask
+            # the compressibility term alpha rho0 P_i on the row's diagonal is balanced by its value
+            # at the last step, so that the row is the Neumann condition once P settles (without
+            # it the state form's alpha pulled the wall pressure to a third of rho g H in still water)
             rhs[rows] = neumann_wall_source(pos, ptr, end, idx, self.re_l, unknown, surface, rows, self.period, coef,
-                                            self.rho0 * self.gravity)[rows]
+                                            self.rho0 * self.gravity)[rows] + diag_add * x0[rows]
         b = rhs[unknown_mask]
         if not surface.any():  # closed or periodic box: the Neumann problem needs a zero-mean source
             b = b - b.mean()
