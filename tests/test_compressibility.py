@@ -118,7 +118,7 @@ def test_sound_speed_rule_scales_with_the_tank():
     assert sim.alpha == pytest.approx(1.0 / (1000.0 * c * c), rel=1e-12)
     assert sim.mu_b == pytest.approx(1.67 * 1000.0 * c * 0.006, rel=1e-12)
     assert sim.alpha == pytest.approx(1e-5, rel=1e-3) and sim.mu_b == pytest.approx(100.0, rel=3e-3)
-    tg = make_simulation(mpsflow.load_case("taylor_green_2d", ["particles.spacing=0.05"]))
+    tg = make_simulation(mpsflow.load_case("taylor_green_2d", ["particles.spacing=0.05", 'solver.scheme="free_surface"']))
     umax = np.sqrt((tg.vel[tg.fluid] ** 2).sum(1)).max()
     assert tg.sound_speed == pytest.approx(5.83 * umax, rel=1e-12)
     fixed = make_simulation(mpsflow.load_case("hydrostatic_2d", ["particles.spacing=0.05", "solver.compressibility=4e-6",

@@ -125,6 +125,16 @@ class SPH(_Section):
 
 class Solver(_Section):
     method: Literal["mps", "shell", "wcsph"] = "mps"
+    # which family of defaults the [solver] keys that the case does not set take (MPS only):
+    # "free_surface" (the keys' own defaults below: the damped equation of state at the tank's
+    # sound speed, dynamic stabilisation, no shifting), "confined" (CONFINED_SCHEME: the nearly
+    # incompressible projection with strong shifting, no dynamic stabilisation, the renormalised
+    # divergence and corrected viscous Laplacian), or "auto" (the default): "confined" when the
+    # fluid fills a closed (or periodic) tank, so that no free surface can form, else
+    # "free_surface". Why: no one scheme was measured to meet still water, Lobovsky's dam break and
+    # Taylor-Green's convergence together; each family meets its own (docs/pressure-study.md, ninth
+    # session). load_case resolves "auto"; a key the case sets always wins over the family
+    scheme: Literal["auto", "free_surface", "confined"] = "auto"
     sph: SPH = Field(default_factory=SPH)
     # MPS model constants (Koshizuka & Oka 1996 defaults), radii in units of l0
     re_number_density: float = Field(default=2.1, gt=1.0, le=5.0)
@@ -510,7 +520,46 @@ def load_case(source: str | Path | dict, overrides: list[str] | dict | None = No
         raise CaseError(_format_validation_error(err, data)) from None
     _validate_method_sections(case, data)
     _check_geometry(case)
+    _resolve_scheme(case)
     return case
+
+
+# the "confined" family's [solver] values (Solver.scheme): measured on taylor_green_2d (ninth
+# session, real pressure on) L1_p of P[n+1] 0.0202 / 0.0142 / 0.0092 at l0 0.04 / 0.02 / 0.01;
+# with the free-surface family 0.390 / 0.293 / 0.312 (its sound speed c = 5.83 U0 and its dynamic
+# stabilisation, which fires on 2 pairs a particle a step in the strained lattice, are the floor)
+CONFINED_SCHEME = {
+    "compressibility": 0.45e-9, "compressibility_form": "absorbing", "compressibility_start": "incompressible",
+    "bulk_viscosity": 0.0, "mixed_relaxation": 0.0, "dynamic_stabilization": 0.0, "shifting": 0.2,
+    "shifting_velocity": "taylor", "divergence": "renormalised", "viscous_laplacian": "corrected",
+}
+
+
+def fluid_fills_tank(case: Case) -> bool:
+    """True when the fluid blocks fill the whole (closed or periodic) tank less its obstacles,
+    so that the flow can have no free surface."""
+    tank = case.tank
+    if tank is None or case.fluid is None or (tank.open_top and not (tank.periodic or [False])[-1]):
+        return False
+    def volume(lo, hi):
+        return math.prod(max(0.0, b - a) for a, b in zip(lo, hi))
+    room = volume(tank.min, tank.max) - sum(volume(o.min, o.max) for o in case.obstacle)
+    return sum(volume(b.min, b.max) for b in case.fluid.block) >= (1.0 - 1e-9) * room
+
+
+def _resolve_scheme(case: Case) -> None:
+    """Solver.scheme "auto" -> "free_surface" or "confined"; the confined family's values go to
+    the [solver] keys the case did not set."""
+    s = case.solver
+    if s.method != "mps":
+        return
+    if s.scheme == "auto":
+        s.scheme = "confined" if fluid_fills_tank(case) else "free_surface"
+    if s.scheme == "confined":
+        explicit = set(s.model_fields_set)
+        for key, value in CONFINED_SCHEME.items():
+            if key not in explicit:
+                setattr(s, key, value)
 
 
 def _validate_method_sections(case: Case, data: dict) -> None:

@@ -27,7 +27,7 @@ from ..validation import impact_metrics, lobovsky_pressure
 
 # the default of the fourth to seventh sessions: mixed source (relaxation 0.1), absorbing
 # compressibility 0.45e-9 1/Pa, shifting 0.02, surface by number density alone
-MIXED = ["solver.compressibility=0.45e-9", 'solver.compressibility_form="absorbing"',
+MIXED = ['solver.scheme="free_surface"', "solver.compressibility=0.45e-9", 'solver.compressibility_form="absorbing"',
          'solver.compressibility_start="incompressible"', "solver.bulk_viscosity=0.0", "solver.mixed_relaxation=0.1",
          "solver.shifting=0.02", 'solver.surface_detection="number_density"', 'solver.surface_onset="anywhere"',
          "solver.real_pressure=false"]
