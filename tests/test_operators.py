@@ -167,6 +167,8 @@ def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
     y = rng.standard_normal((n, 2))
     assert np.abs(G.rmatvec(y) - A.T @ y.ravel()).max() < 1e-12 * np.abs(A.T @ y.ravel()).max()
     assert np.abs(G.column_norms2() - np.asarray(A.multiply(A).sum(0)).ravel()).max() < 1e-12 * A.multiply(A).max()
+    want = A.T @ (A @ x) + 0.3 * x
+    assert np.abs(G.normal_apply(x, 0.3) - want).max() < 1e-12 * np.abs(want).max()
 
 
 def test_damped_least_squares_matches_the_dense_solution():

@@ -539,59 +539,93 @@ def blocks_apply(col, val, start, stop, x):
     return out
 
 
-@nb.njit(cache=True)
-def blocks_transpose(col, start, stop, m):
-    """The entries of each column of a block-row matrix (``gradient_matrix_blocks``), by counting
-    sort: column c's entries are ent[tptr[c]:tptr[c + 1]], in rows trow[...] (row order)."""
-    tptr = np.zeros(m + 1, np.int64)
-    for r in range(stop.shape[0]):
-        for k in range(start[r], stop[r]):
-            tptr[col[k] + 1] += 1
-    for c in range(m):
-        tptr[c + 1] += tptr[c]
-    fill = tptr[:-1].copy()
-    nnz = tptr[m]
-    ent = np.empty(nnz, np.int64)
-    trow = np.empty(nnz, np.int64)
-    for r in range(stop.shape[0]):
-        for k in range(start[r], stop[r]):
-            c = col[k]
-            ent[fill[c]] = k
-            trow[fill[c]] = r
-            fill[c] += 1
-    return tptr, ent, trow
+# row chunks of the block products' scatters: each accumulates into a buffer of its own, and the
+# buffers are summed in chunk order, so the result does not depend on the thread count
+SCATTER_CHUNKS = 4
+
+
+@nb.njit(cache=True, inline="always")
+def _chunk_rows(nr, c):
+    return (nr * c) // SCATTER_CHUNKS, (nr * (c + 1)) // SCATTER_CHUNKS
 
 
 @nb.njit(cache=True, parallel=True)
-def blocks_apply_transpose(val, tptr, ent, trow, y):
-    """(G^T y)[c] = sum over column c's entries k (row r) of val[k, :] . y[r, :], with the column
-    lists of ``blocks_transpose`` (a parallel gather)."""
-    m = tptr.shape[0] - 1
+def _sum_chunks(buf):
+    m = buf.shape[1]
+    out = np.empty(m)
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for j in range(lo, hi):
+            s = 0.0
+            for t in range(SCATTER_CHUNKS):
+                s += buf[t, j]
+            out[j] = s
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def blocks_apply_transpose(col, val, start, stop, y, m):
+    """(G^T y)[c] = sum over the entries k of column c (row r) of val[k, :] . y[r, :], G the block
+    matrix of ``gradient_matrix_blocks`` over m columns: a scatter of each row chunk into a
+    buffer of its own (SCATTER_CHUNKS), no column lists needed."""
+    nr = stop.shape[0]
     dim = val.shape[1]
-    out = np.zeros(m)
-    for c in nb.prange(m):
-        s = 0.0
-        for q in range(tptr[c], tptr[c + 1]):
-            k, r = ent[q], trow[q]
+    buf = np.zeros((SCATTER_CHUNKS, m))
+    for t in nb.prange(SCATTER_CHUNKS):
+        lo, hi = _chunk_rows(nr, t)
+        for r in range(lo, hi):
+            for k in range(start[r], stop[r]):
+                s = 0.0
+                for a in range(dim):
+                    s += val[k, a] * y[r, a]
+                buf[t, col[k]] += s
+    return _sum_chunks(buf)
+
+
+@nb.njit(cache=True, parallel=True)
+def blocks_normal_apply(col, val, start, stop, x, damp2):
+    """G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
+    (G x)_r is formed and scattered back through the same entries at once."""
+    nr = stop.shape[0]
+    dim = val.shape[1]
+    m = x.shape[0]
+    buf = np.zeros((SCATTER_CHUNKS, m))
+    for t in nb.prange(SCATTER_CHUNKS):
+        lo, hi = _chunk_rows(nr, t)
+        g = np.empty(dim)
+        for r in range(lo, hi):
             for a in range(dim):
-                s += val[k, a] * y[r, a]
-        out[c] = s
+                g[a] = 0.0
+            for k in range(start[r], stop[r]):
+                xc = x[col[k]]
+                for a in range(dim):
+                    g[a] += val[k, a] * xc
+            for k in range(start[r], stop[r]):
+                s = 0.0
+                for a in range(dim):
+                    s += val[k, a] * g[a]
+                buf[t, col[k]] += s
+    out = _sum_chunks(buf)
+    for j in nb.prange(m):
+        out[j] += damp2 * x[j]
     return out
 
 
 @nb.njit(cache=True, parallel=True)
-def blocks_column_norms2(val, tptr, ent):
-    """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (column lists of ``blocks_transpose``)."""
-    m = tptr.shape[0] - 1
-    out = np.zeros(m)
-    for c in nb.prange(m):
-        s = 0.0
-        for q in range(tptr[c], tptr[c + 1]):
-            k = ent[q]
-            for a in range(val.shape[1]):
-                s += val[k, a] * val[k, a]
-        out[c] = s
-    return out
+def blocks_column_norms2(col, val, start, stop, m):
+    """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (G as for ``blocks_apply``)."""
+    nr = stop.shape[0]
+    dim = val.shape[1]
+    buf = np.zeros((SCATTER_CHUNKS, m))
+    for t in nb.prange(SCATTER_CHUNKS):
+        lo, hi = _chunk_rows(nr, t)
+        for r in range(lo, hi):
+            for k in range(start[r], stop[r]):
+                s = 0.0
+                for a in range(dim):
+                    s += val[k, a] * val[k, a]
+                buf[t, col[k]] += s
+    return _sum_chunks(buf)
 
 
 @nb.njit(cache=True, parallel=True)

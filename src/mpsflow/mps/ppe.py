@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..neighbors import min_image
-from .operators import blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_transpose, weight_r2
+from .operators import blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply, weight_r2
 
 
 @nb.njit(cache=True, parallel=True)
@@ -985,21 +985,19 @@ class BlockRows:
 
     def __init__(self, col, val, start, stop, m):
         self.col, self.val, self.start, self.stop, self.m = col, val, start, stop, m
-        self._t = None
-
-    def _columns(self):
-        if self._t is None:
-            self._t = blocks_transpose(self.col, self.start, self.stop, self.m)
-        return self._t
 
     def __matmul__(self, x):
         return blocks_apply(self.col, self.val, self.start, self.stop, x)
 
     def rmatvec(self, y):
-        return blocks_apply_transpose(self.val, *self._columns(), y)
+        return blocks_apply_transpose(self.col, self.val, self.start, self.stop, y, self.m)
+
+    def normal_apply(self, x, damp2=0.0):
+        """G^T G x + damp2 x (one pass over the entries)."""
+        return blocks_normal_apply(self.col, self.val, self.start, self.stop, x, damp2)
 
     def column_norms2(self):
-        return blocks_column_norms2(self.val, *self._columns()[:2])
+        return blocks_column_norms2(self.col, self.val, self.start, self.stop, self.m)
 
     def tocsr(self):
         """The same matrix as scipy CSR, (dim * rows) x m (for tests and inspection)."""
@@ -1016,7 +1014,8 @@ class BlockRows:
 def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=None):
     """min |G x - b|^2 + damp2 |x - x_ref|^2 by Jacobi-preconditioned CG on the normal equations
     (G^T G + damp2 I) y = G^T (b - G x_ref), x = x_ref + y, matrix-free (two block products an
-    iteration), from y0 (default 0), stopping at |residual| <= atol. Returns (x, iterations,
+    iteration, fused in ``BlockRows.normal_apply``), from y0 (default 0), stopping at
+    |residual| <= atol. Returns (x, iterations,
     |residual|); a breakdown (p.Ap = 0) raises ZeroDivisionError as ``solve_spd`` does."""
     rhs = G.rmatvec(b - G @ x_ref)
     dinv = 1.0 / (G.column_norms2() + damp2)
@@ -1025,14 +1024,14 @@ def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=
         r = rhs
     else:
         y = y0.copy()
-        r = rhs - G.rmatvec(G @ y) - damp2 * y
+        r = rhs - G.normal_apply(y, damp2)
     z = dinv * r
     p = z.copy()
     rz = float(r @ z)
     res = float(np.linalg.norm(r))
     it = 0
     while res > atol and it < maxiter:
-        q = G.rmatvec(G @ p) + damp2 * p
+        q = G.normal_apply(p, damp2)
         pq = float(p @ q)
         if pq == 0.0:
             raise ZeroDivisionError("p.Ap = 0 in the damped least-squares CG")
