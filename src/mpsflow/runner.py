@@ -50,8 +50,23 @@ class Result:
     files: list[str] = field(default_factory=list)
 
 
+def single_threaded_blas() -> None:
+    """Limit the BLAS library's thread pool (OpenBLAS under numpy) to one thread, for the process.
+
+    Why: the steps' vector operations (CG's dot products and norms on 10^4-10^6 doubles) are too
+    short to gain from BLAS threads, and OpenBLAS's threads spin after each call, taking the cores
+    that numba's parallel loops need next. Measured (ninth session, dam_break_2d at 24 k particles,
+    one numba thread with a second process on the other core): the real-pressure solve took
+    497-610 ms a step with OpenBLAS's two threads and 165 ms with one; the step 1 017 -> 511 ms."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")
+
+
 def make_simulation(case: Case):
-    """The method named by ``solver.method`` (one module each)."""
+    """The method named by ``solver.method`` (one module each). Sets the BLAS thread pool to one
+    thread (see :func:`single_threaded_blas`)."""
+    single_threaded_blas()
     m = case.solver.method
     if m == "mps":
         from .mps.solver import MPSSimulation
