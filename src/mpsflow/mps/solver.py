@@ -181,7 +181,8 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         x, it, res = self._without_breakdown(solve_spd, "pressure solve", A,
                                              diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
-                                             s.preconditioner, pos=pos[unknown_mask], spacing=self.l0)
+                                             self.preconditioner_for(diag_add, coef), pos=pos[unknown_mask],
+                                             spacing=self.l0)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(
@@ -198,6 +199,18 @@ class MPSSimulation(ParticleSimulation):
             self.stats["negative_clamped"] += int(neg.sum())
             p[neg] = 0.0
         return p, surface
+
+    def preconditioner_for(self, diag_add, coef):
+        """``solver.preconditioner``, with "auto" resolved for this matrix: "mic" where the
+        compressibility term alpha rho0 is at least AUTO_MIC_DIAGONAL of a lattice row's
+        Laplacian diagonal (coef n0 = tau^2 2d / lambda): such a matrix's condition number is
+        bounded independently of N (below 1 + 2 / that fraction), so MIC's iterations do not grow
+        with N and multigrid's set-up does not pay. Otherwise "auto" (ppe.solve_spd: multigrid
+        from AUTO_MULTIGRID_FROM unknowns on)."""
+        pc = self.case.solver.preconditioner
+        if pc == "auto" and diag_add >= AUTO_MIC_DIAGONAL * coef * self.n0_l:
+            return "mic"
+        return pc
 
     def compressibility(self, dt):
         """alpha of eq 41's matrix. With compressibility_form = "state" the first step is solved
@@ -602,6 +615,13 @@ class MPSSimulation(ParticleSimulation):
             "time_split_s": dict(self.timers),
         })
         return out
+
+
+# "auto" takes MIC at any size when eq 41's compressibility term is this fraction of the
+# Laplacian diagonal or more (preconditioner_for). Measured (ninth session, dam_break_2d at 24 k
+# particles, the default's state form, fraction ~0.4, two threads): MIC 37 ms a solve (10-13
+# iterations), multigrid 90 ms; the absorbing form's 0.45e-9 1/Pa gives a fraction of ~1e-4
+AUTO_MIC_DIAGONAL = 0.01
 
 
 def op_weight_l0(re, l0):
