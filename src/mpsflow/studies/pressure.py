@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import load_case, run
 from ..errors import SimulationError
-from ..validation import impact_metrics, lobovsky_pressure
+from ..validation import impact_metrics, lobovsky_pressure, moving_average
 
 # the default of the fourth to seventh sessions: mixed source (relaxation 0.1), absorbing
 # compressibility 0.45e-9 1/Pa, shifting 0.02, surface by number density alone
@@ -158,7 +158,51 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     fig.savefig(img / "pressure_lobovsky.png", dpi=110)
     plt.close(fig)
 
-    e = impact_metrics(exp["T"], exp["P1"], math.sqrt(0.3 / 9.81))
+    ts = math.sqrt(0.3 / 9.81)
+    # the post-impact noise: amplitude spectrum of p minus its 11 ms moving average over the
+    # metric window 3 <= T <= 5.5 (the residual whose rms the noise figure is)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for name, T, p in [("experiment", exp["T"], exp["P1"])] + [(m["scheme"], m["T"], m["p"]) for m in lob if "T" in m]:
+        T, p = np.asarray(T, float), np.asarray(p, float)
+        sel = (T >= 3.0) & (T <= 5.5) & np.isfinite(p)
+        if sel.sum() < 8:
+            continue
+        t = T[sel] * ts
+        r = p[sel] - moving_average(T * ts, p, 0.011)[sel]
+        # resampled on a uniform grid (the runs' steps vary) at the mean sample interval
+        dt = float(np.mean(np.diff(t)))
+        tu = np.arange(t[0], t[-1], dt)
+        ru = np.interp(tu, t, r)
+        amp = np.abs(np.fft.rfft(ru)) * 2 / len(ru)
+        f = np.fft.rfftfreq(len(ru), dt)
+        ax.loglog(f[1:], amp[1:], lw=0.7, color="k" if name == "experiment" else None, label=name)
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel("residual amplitude / (ρ g H)")
+    ax.set_title("P1 after the impact: p minus its 11 ms moving average, 3 ≤ T ≤ 5.5", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(img / "pressure_lobovsky_noise.png", dpi=110)
+    plt.close(fig)
+    # Taylor-Green's convergence lines: L1 error of P[n+1] (solid) and P* (dashed) against l0
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for t in tg:
+        ok = [r for r in t["rows"] if "L1_p" in r]
+        if not ok:
+            continue
+        h = [r["l0"] for r in ok]
+        line, = ax.loglog(h, [r["L1_p"] for r in ok], "o-", label=f"{t['scheme']} P[n+1]")
+        ax.loglog(h, [r["L1_pstar"] for r in ok], "x--", color=line.get_color(), label=f"{t['scheme']} P*")
+    ax.set_xlabel("l0")
+    ax.set_ylabel("L1_p = mean|p - p_e| / max|p_e|")
+    ax.set_title("Taylor-Green (Re = 100) pressure error at t = end", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(img / "pressure_taylor_green.png", dpi=110)
+    plt.close(fig)
+
+    e = impact_metrics(exp["T"], exp["P1"], ts)
     lines = [
         "# Pressure study (issue 3)",
         "",
@@ -189,7 +233,8 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
         else:
             lines.append(f"| {m['scheme']} | {m['arrival_T']:.3f} | {m['first_peak']:.2f} | "
                          f"{m['plateau_mean']:.3f} | {100 * m['noise_fraction']:.1f}% |")
-    lines += ["", "![](img/pressure_lobovsky.png)", "", "## Taylor–Green vortex (Re = 100), at the end time", "",
+    lines += ["", "![](img/pressure_lobovsky.png)", "", "![](img/pressure_lobovsky_noise.png)", "",
+              "## Taylor–Green vortex (Re = 100), at the end time", "",
               "| scheme | l0 | L1 error of P | L1 error of P* | u_max decay error |", "|---|---|---|---|---|"]
     for t in tg:
         for r in t["rows"]:
@@ -200,6 +245,7 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
                              f"{100 * r['decay_err']:+.2f}% |")
         lines.append(f"| {t['scheme']} | observed order | {_order(t['rows'], 'L1_p'):.2f} | "
                      f"{_order(t['rows'], 'L1_pstar'):.2f} | |")
+    lines += ["", "![](img/pressure_taylor_green.png)"]
     (docs / "pressure-study-results.md").write_text("\n".join(lines) + "\n")
 
 
