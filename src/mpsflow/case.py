@@ -541,6 +541,7 @@ def fluid_fills_tank(case: Case) -> bool:
     tank = case.tank
     if tank is None or case.fluid is None or (tank.open_top and not (tank.periodic or [False])[-1]):
         return False
+
     def volume(lo, hi):
         return math.prod(max(0.0, b - a) for a, b in zip(lo, hi))
     room = volume(tank.min, tank.max) - sum(volume(o.min, o.max) for o in case.obstacle)
