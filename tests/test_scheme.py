@@ -1,5 +1,5 @@
 """solver.scheme: the family of defaults the [solver] keys take. "auto" gives the confined
-family to a fluid that fills its closed or periodic tank (no free surface can form) and the
+family to a fluid that fills a tank periodic along every axis (no free surface, no wall) and the
 free-surface family otherwise; a key the case sets wins over the family. On the confined
 family's flow, the periodic Taylor-Green vortex, the default pressure P[n+1] must converge to
 the analytic one (issue 3)."""
@@ -17,11 +17,14 @@ def test_auto_scheme_follows_the_free_surface():
     assert mpsflow.load_case("taylor_green_2d").solver.scheme == "confined"
     for name in ("dam_break_2d", "hydrostatic_2d", "dam_break_lobovsky_2d", "dam_break_3d"):
         assert mpsflow.load_case(name).solver.scheme == "free_surface", name
-    # hydrostatic_2d's water filling its tank to a closed lid: confined
+    # a fluid filling a box with walls keeps the free-surface family (the confined one blew up
+    # there, case.Solver.scheme); so does a periodic box the fluid does not fill
     full = mpsflow.load_case("hydrostatic_2d", ["tank.max=[0.5, 0.5]", "tank.open_top=false"])
-    assert full.solver.scheme == "confined"
-    # the same with the lid open keeps its free surface
-    assert mpsflow.load_case("hydrostatic_2d", ["tank.max=[0.5, 0.5]"]).solver.scheme == "free_surface"
+    assert full.solver.scheme == "free_surface"
+    channel = mpsflow.load_case("taylor_green_2d", ["tank.periodic=[true, false]"])
+    assert channel.solver.scheme == "free_surface"
+    half = mpsflow.load_case("taylor_green_2d", ["fluid.block=[{min = [0.0, 0.0], max = [1.0, 0.5]}]"])
+    assert half.solver.scheme == "free_surface"
 
 
 def test_confined_family_fills_only_the_unset_keys():

@@ -130,10 +130,13 @@ class Solver(_Section):
     # sound speed, dynamic stabilisation, no shifting), "confined" (CONFINED_SCHEME: the nearly
     # incompressible projection with strong shifting, no dynamic stabilisation, the renormalised
     # divergence and corrected viscous Laplacian), or "auto" (the default): "confined" when the
-    # fluid fills a closed (or periodic) tank, so that no free surface can form, else
+    # fluid fills a tank periodic along every axis (no free surface can form, no wall), else
     # "free_surface". Why: no one scheme was measured to meet still water, Lobovsky's dam break and
     # Taylor-Green's convergence together; each family meets its own (docs/pressure-study.md, ninth
-    # session). load_case resolves "auto"; a key the case sets always wins over the family
+    # session). With walls the confined family is not measured to hold: still water filling a
+    # closed box (hydrostatic_2d with the lid at 0.5 m, l0 0.02) blew up at 0.094 s with it, and
+    # held with the free-surface family (slope 0.985 rho g, scatter 0.88% of rho g H at 1 s).
+    # load_case resolves "auto"; a key the case sets always wins over the family
     scheme: Literal["auto", "free_surface", "confined"] = "auto"
     sph: SPH = Field(default_factory=SPH)
     # MPS model constants (Koshizuka & Oka 1996 defaults), radii in units of l0
@@ -535,11 +538,11 @@ CONFINED_SCHEME = {
 }
 
 
-def fluid_fills_tank(case: Case) -> bool:
-    """True when the fluid blocks fill the whole (closed or periodic) tank less its obstacles,
-    so that the flow can have no free surface."""
+def fluid_fills_periodic_box(case: Case) -> bool:
+    """True when the tank is periodic along every axis (no walls) and the fluid blocks fill it
+    less its obstacles, so that the flow can have no free surface and meets no wall."""
     tank = case.tank
-    if tank is None or case.fluid is None or (tank.open_top and not (tank.periodic or [False])[-1]):
+    if tank is None or case.fluid is None or not tank.periodic or not all(tank.periodic):
         return False
 
     def volume(lo, hi):
@@ -555,7 +558,7 @@ def _resolve_scheme(case: Case) -> None:
     if s.method != "mps":
         return
     if s.scheme == "auto":
-        s.scheme = "confined" if fluid_fills_tank(case) else "free_surface"
+        s.scheme = "confined" if fluid_fills_periodic_box(case) else "free_surface"
     if s.scheme == "confined":
         explicit = set(s.model_fields_set)
         for key, value in CONFINED_SCHEME.items():
