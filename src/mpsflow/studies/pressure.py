@@ -4,7 +4,8 @@
 
 Schemes (``[solver]`` settings over the case's own): standard MPS (Koshizuka & Oka:
 number-density source, P*, no shifting), + particle shifting, + the seed's
-deformation source (eq 28), + mixed source, + real pressure P[n+1] (least squares).
+deformation source (eq 28), + mixed source, + real pressure P[n+1] (least squares) alone and
+with eq 28 ("seed"), the previous and the present default.
 Cases: hydrostatic_2d (bottom-pressure mean, noise after settling, spurious speed),
 dam_break_lobovsky_2d (sensor P1: arrival, first peak, plateau, post-impact noise
 against Lobovsky et al. 2014) and taylor_green_2d at three resolutions (pressure L1
@@ -39,6 +40,10 @@ SCHEMES = {
     "deformation": KO + ["solver.shifting=0.0", 'solver.source="deformation"', "solver.mixed_relaxation=0.01"],
     "deformation+shifting": KO + ["solver.shifting=0.02", 'solver.source="deformation"', "solver.mixed_relaxation=0.01"],
     "mixed+shifting": KO + ["solver.shifting=0.02", 'solver.source="mixed"', "solver.mixed_relaxation=0.01"],
+    # the seed's improvements on standard MPS: the real pressure P[n+1] alone, and with eq 28's density
+    "real-pressure": KO + ["solver.shifting=0.0", "solver.real_pressure=true"],
+    "seed": KO + ["solver.shifting=0.0", 'solver.source="deformation"', "solver.mixed_relaxation=0.01",
+                  "solver.real_pressure=true"],
     # mixed source 0.1, renormalised interior gradient, dynamic stabilisation 0.99 l0 at 0.3
     "previous-default": MIXED,
     # since the eighth session: the damped equation of state at c = 5.83 sqrt(gH), mu_b = 1.67
@@ -260,9 +265,9 @@ def main(argv=None) -> int:
     spacings = (0.05, 0.04) if a.quick else (0.04, 0.02, 0.01)
     hyd = [hydrostatic(s, x, out, h_end) for s, x in SCHEMES.items()]
     lob = [lobovsky(s, x, out, l_end) for s, x in SCHEMES.items()
-           if s in ("standard", "shifting", "previous-default", "default", "default-pstar")]
+           if s in ("standard", "shifting", "real-pressure", "seed", "previous-default", "default", "default-pstar")]
     tg = [taylor_green(s, x, out, spacings, tg_end) for s, x in SCHEMES.items()
-          if s in ("standard", "previous-default", "default", "smooth-flow")]
+          if s in ("standard", "real-pressure", "seed", "previous-default", "default", "smooth-flow")]
     write_doc(docs, hyd, lob, tg, a.quick)
     print(f"wrote {docs / 'pressure-study-results.md'}")
     return 0
