@@ -38,9 +38,8 @@ def test_least_squares_is_the_default_form():
 def test_least_squares_real_pressure_is_the_taylor_green_pressure():
     """Periodic Taylor-Green vortex (Re = 100): early on, P[n+1] is the analytic
     p = -rho U^2 e^{2bt} (cos 4 pi x + cos 4 pi y)/4 (mean removed) to a few per cent of its peak."""
-    import math
-
     from mpsflow.studies.pressure import MIXED
+    from mpsflow.validation import taylor_green_pressure_error
 
     # on the incompressible previous default: the default's sound speed (c = 5.83 U0 here) adds a
     # compressibility error of its own (L1 0.161 for P* and P[n+1] alike at this time; see
@@ -52,12 +51,9 @@ def test_least_squares_real_pressure_is_the_taylor_green_pressure():
     while sim.time < 0.05:
         sim.step(sim.stable_dt())
     f = sim.fluid
-    x, y = sim.pos[f, 0], sim.pos[f, 1]
-    b = -8 * math.pi ** 2 / 100
-    pe = -math.exp(2 * b * sim.time) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
-    pe -= pe.mean()
+
     def l1(p):
-        return np.abs(p - p.mean() - pe).mean() / np.abs(pe).max()
+        return taylor_green_pressure_error(sim.pos[f], p, sim.time)
 
     print(f"\nTaylor-Green at t = {sim.time:.3f}: L1 P[n+1] {l1(sim.pressure[f]):.4f}, "
           f"P* {l1(sim.pressure_temporal[f]):.4f} of max |p_e|")

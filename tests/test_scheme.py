@@ -3,14 +3,12 @@ family to a fluid that fills a tank periodic along every axis (no free surface, 
 free-surface family otherwise; a key the case sets wins over the family. On the confined
 family's flow, the periodic Taylor-Green vortex, the default pressure P[n+1] must converge to
 the analytic one (issue 3)."""
-import math
-
-import numpy as np
 import pytest
 
 import mpsflow
 from mpsflow.case import CONFINED_SCHEME, Solver
 from mpsflow.runner import make_simulation
+from mpsflow.validation import taylor_green_pressure_error
 
 
 def test_auto_scheme_follows_the_free_surface():
@@ -47,15 +45,8 @@ def _taylor_green_l1(l0):
     while sim.time < 0.3 - 1e-12:
         sim.step(min(sim.stable_dt(), 0.3 - sim.time))
     f = sim.fluid
-    x, y = sim.pos[f, 0], sim.pos[f, 1]
-    b = -8 * math.pi ** 2 / 100
-    pe = -math.exp(2 * b * sim.time) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
-    pe -= pe.mean()
-
-    def l1(p):
-        return float(np.abs(p - p.mean() - pe).mean() / np.abs(pe).max())
-
-    return l1(sim.pressure[f]), l1(sim.pressure_temporal[f])
+    return (taylor_green_pressure_error(sim.pos[f], sim.pressure[f], sim.time),
+            taylor_green_pressure_error(sim.pos[f], sim.pressure_temporal[f], sim.time))
 
 
 def test_default_taylor_green_pressure_converges():

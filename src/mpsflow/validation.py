@@ -101,3 +101,15 @@ def impact_metrics(T, p, t_scale, window=(3.0, 5.5), smooth_s=0.011):
     noise = float(np.sqrt(np.mean((p[sel] - smooth[sel]) ** 2))) if sel.any() else math.nan
     return {"arrival_T": arrival, "first_peak": peak, "plateau_mean": mean, "noise_rms": noise,
             "noise_fraction": noise / mean if mean else math.nan}
+
+
+def taylor_green_pressure_error(pos, p, t, re=100.0):
+    """L1_p = mean |p - p_e| / max |p_e| of a Taylor-Green pressure field (issue 3), each with its
+    mean removed: p_e = -e^{2bt} (cos 4 pi x + cos 4 pi y) / 4, b = -8 pi^2 / Re (rho = U = 1, the
+    unit box; shared/validation/analytic_taylor_green_2d.csv). ``pos`` n x 2, ``p`` n."""
+    x, y = pos[:, 0], pos[:, 1]
+    b = -8 * math.pi ** 2 / re
+    pe = -math.exp(2 * b * t) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
+    pe = pe - pe.mean()
+    return float(np.abs((p - p.mean()) - pe).mean() / np.abs(pe).max())
+

@@ -564,10 +564,9 @@ def _sum_chunks(buf):
 
 
 @nb.njit(cache=True, parallel=True)
-def blocks_apply_transpose(col, val, start, stop, y, m):
-    """(G^T y)[c] = sum over the entries k of column c (row r) of val[k, :] . y[r, :], G the block
-    matrix of ``gradient_matrix_blocks`` over m columns: a scatter of each row chunk into a
-    buffer of its own (SCATTER_CHUNKS), no column lists needed."""
+def _scatter_columns(col, val, start, stop, y, m, squares):
+    """sum over the entries k of each column c (row r) of val[k, :] . y[r, :], or of |val[k, :]|^2
+    with ``squares``: a scatter of each row chunk into a buffer of its own (SCATTER_CHUNKS)."""
     nr = stop.shape[0]
     dim = val.shape[1]
     buf = np.zeros((SCATTER_CHUNKS, m))
@@ -577,9 +576,14 @@ def blocks_apply_transpose(col, val, start, stop, y, m):
             for k in range(start[r], stop[r]):
                 s = 0.0
                 for a in range(dim):
-                    s += val[k, a] * y[r, a]
+                    s += val[k, a] * (val[k, a] if squares else y[r, a])
                 buf[t, col[k]] += s
     return _sum_chunks(buf)
+
+
+def blocks_apply_transpose(col, val, start, stop, y, m):
+    """G^T y for the block matrix G of ``gradient_matrix_blocks`` over m columns (no column lists)."""
+    return _scatter_columns(col, val, start, stop, y, m, False)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -611,21 +615,9 @@ def blocks_normal_apply(col, val, start, stop, x, damp2):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
 def blocks_column_norms2(col, val, start, stop, m):
     """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (G as for ``blocks_apply``)."""
-    nr = stop.shape[0]
-    dim = val.shape[1]
-    buf = np.zeros((SCATTER_CHUNKS, m))
-    for t in nb.prange(SCATTER_CHUNKS):
-        lo, hi = _chunk_rows(nr, t)
-        for r in range(lo, hi):
-            for k in range(start[r], stop[r]):
-                s = 0.0
-                for a in range(dim):
-                    s += val[k, a] * val[k, a]
-                buf[t, col[k]] += s
-    return _sum_chunks(buf)
+    return _scatter_columns(col, val, start, stop, np.zeros((1, val.shape[1])), m, True)
 
 
 @nb.njit(cache=True, parallel=True)

@@ -24,7 +24,7 @@ import numpy as np
 
 from .. import load_case, run
 from ..errors import SimulationError
-from ..validation import impact_metrics, lobovsky_pressure, moving_average
+from ..validation import impact_metrics, lobovsky_pressure, moving_average, taylor_green_pressure_error
 
 # the default of the fourth to seventh sessions: mixed source (relaxation 0.1), absorbing
 # compressibility 0.45e-9 1/Pa, shifting 0.02, surface by number density alone
@@ -103,13 +103,10 @@ def taylor_green(scheme, extra, out, spacings, end):
             continue
         sim = res.sim
         f = sim.fluid
-        x, y = sim.pos[f, 0], sim.pos[f, 1]
         b = -8 * math.pi ** 2 / 100
-        pe = -math.exp(2 * b * sim.time) * (np.cos(4 * np.pi * x) + np.cos(4 * np.pi * y)) / 4
-        pe -= pe.mean()
 
         def l1(pp):
-            return float(np.abs((pp - pp.mean()) - pe).mean() / np.abs(pe).max())
+            return taylor_green_pressure_error(sim.pos[f], pp, sim.time)
 
         umax = float(np.sqrt((sim.vel[f] ** 2).sum(1)).max())
         rows.append({"l0": l0, "L1_p": l1(sim.pressure[f]), "L1_pstar": l1(sim.pressure_temporal[f]),
