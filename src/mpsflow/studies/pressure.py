@@ -121,6 +121,17 @@ def _order(rows, key):
     return float(math.log(ok[0][key] / ok[-1][key]) / math.log(ok[0]["l0"] / ok[-1]["l0"]))
 
 
+def _save(fig, ax, path, legend_size=8, grid="major"):
+    """Legend, grid, layout, PNG at 110 dpi, figure closed: every plot of the study."""
+    import matplotlib.pyplot as plt
+
+    ax.legend(fontsize=legend_size)
+    ax.grid(alpha=0.3, which=grid)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     import matplotlib
 
@@ -139,11 +150,7 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     ax.set_xlabel("t [s]")
     ax.set_ylabel("bottom p / (ρ g H)")
     ax.set_ylim(0.5, 1.5)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(img / "pressure_hydrostatic.png", dpi=110)
-    plt.close(fig)
+    _save(fig, ax, img / "pressure_hydrostatic.png")
     exp = lobovsky_pressure()
     fig, ax = plt.subplots(figsize=(8, 4))
     ax.plot(exp["T"], exp["P1"], "k-", lw=0.6, alpha=0.6, label="Lobovsky et al. 2014, event 5")
@@ -154,11 +161,7 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     ax.set_xlabel("T = t √(g/H)")
     ax.set_ylabel("P1 (3 mm) p / (ρ g H)")
     ax.set_ylim(-0.2, 3.5)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(img / "pressure_lobovsky.png", dpi=110)
-    plt.close(fig)
+    _save(fig, ax, img / "pressure_lobovsky.png")
 
     ts = math.sqrt(0.3 / 9.81)
     # the post-impact noise: amplitude spectrum of p minus its 11 ms moving average over the
@@ -181,11 +184,7 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     ax.set_xlabel("frequency [Hz]")
     ax.set_ylabel("residual amplitude / (ρ g H)")
     ax.set_title("P1 after the impact: p minus its 11 ms moving average, 3 ≤ T ≤ 5.5", fontsize=9)
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(img / "pressure_lobovsky_noise.png", dpi=110)
-    plt.close(fig)
+    _save(fig, ax, img / "pressure_lobovsky_noise.png", grid="both")
     # Taylor-Green's convergence lines: L1 error of P[n+1] (solid) and P* (dashed) against l0
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for t in tg:
@@ -198,11 +197,7 @@ def write_doc(docs: Path, hyd, lob, tg, quick: bool):
     ax.set_xlabel("l0")
     ax.set_ylabel("L1_p = mean|p - p_e| / max|p_e|")
     ax.set_title("Taylor-Green (Re = 100) pressure error at t = end", fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3, which="both")
-    fig.tight_layout()
-    fig.savefig(img / "pressure_taylor_green.png", dpi=110)
-    plt.close(fig)
+    _save(fig, ax, img / "pressure_taylor_green.png", legend_size=7, grid="both")
 
     e = impact_metrics(exp["T"], exp["P1"], ts)
     lines = [
