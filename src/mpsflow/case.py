@@ -27,7 +27,8 @@ class _Section(BaseModel):
 
 class CaseInfo(_Section):
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.\-]+$")
-    dim: Literal[2, 3]
+    # an integer: pydantic's Literal would take 2.0 for 2, so the range is checked on a strict int
+    dim: int = Field(ge=2, le=3)
     description: str = ""
     validation: Literal["none", "martin_moyce", "hydrostatic", "lobovsky", "taylor_green"] = "none"
 
