@@ -200,7 +200,9 @@ def test_sigterm_in_process_exits_143_and_resume_rebuilds_the_animation(tmp_path
 
 @pytest.mark.parametrize("sets, words", [
     (["time.dt=0.05"], ["step 1,", "Courant number", "hint: reduce time.courant"]),
-    (["physics.gravity=[0.0, -1.0e5]"], ["step 0,", "hint: reduce time.courant"]),
+    # the rest start holds the column at step 0 (its pressure is the least squares of grad P = rho0 g);
+    # the first step's fall of g dt^2 then trips the Courant check
+    (["physics.gravity=[0.0, -1.0e5]"], ["step 1,", "Courant number", "hint: reduce time.courant"]),
     (["solver.max_iterations=1"], ["step 0,", "pressure solve did not converge"]),
 ])
 def test_blow_up_stops_with_exit_3_and_keeps_the_state(tmp_path, sets, words):

@@ -474,7 +474,7 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
     nr = rows.shape[0]
     dim = pos.shape[1]
     cap = start[nr]
-    col = np.zeros(cap, np.int64)
+    col = np.zeros(cap, np.int32)  # unknowns < 2^31; 4 B an entry less at 1.3 M particles
     val = np.zeros((cap, dim))
     stop = np.empty(nr, np.int64)
     for r in nb.prange(nr):

@@ -23,9 +23,6 @@ from .ppe import (BlockRows, anchor_floating_clusters, assemble_ppe, neumann_wal
                   solve_spd)
 
 REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
-# the rest start's anchor: only the unknowns no fluid row sees stay at the incompressible guess
-# (which reads ~0.90 rho g H at the bottom of a still tank: the start must move away from it)
-REST_ANCHOR = 1e-3
 
 
 class MPSSimulation(ParticleSimulation):
@@ -230,19 +227,23 @@ class MPSSimulation(ParticleSimulation):
             return self.alpha / (1.0 + self.alpha * self.mu_b / dt)
         return self.alpha
 
-    def rest_pressure(self, pos, vel, dt, n_star, p_incompressible):
+    def rest_pressure(self, pos, vel, dt, n_star):
         """The equation-of-state form's first pressure with ``compressibility_start = "rest"``: the
         P that cancels the predicted acceleration (V* - V[n])/tau of every fluid particle in the
         least-squares sense, i.e. grad P = rho0 (g + nu lap V) (the momentum equation of seed
         eq 23 with dV/dt = 0; hydrostatic for a fluid at rest), P = 0 on the free surface, solved
-        as the least-squares real pressure (sections 25-26) from ``p_incompressible``.
+        as the least-squares real pressure (sections 25-26) from the Poisson start
+        (``poisson_start``: eq 41's matrix solved once, counted as the step's PPE solve), with
+        the real pressure's anchor towards that start. Its CG takes 32 iterations at 3 k, 7 k,
+        11 k and 24 k particles (from the incompressible P* with a weak anchor: 388 - 916,
+        growing as N^0.3).
 
         Why: the first incompressible solve of the velocity-divergence source reads only 0.90 rho g
         H at the bottom of the still tank (the source sees the fluid-wall velocity jump of one step,
         not the weight of the column); taken as the equation of state's initial pressure, that
         10% deficit rings as the tank's acoustic mode (c / 4H = 9 Hz at alpha = 3e-6) for the whole
         run (docs/pressure-study.md, sixth session)."""
-        return self.real_pressure_least_squares(pos, self.vel - vel, dt, n_star, p_incompressible, REST_ANCHOR)
+        return self.real_pressure_least_squares(pos, self.vel - vel, dt, n_star, None, start="poisson")
 
     def update_elastic_pressure(self, p, surface, dt):
         """P_e[n+1] = P_e[n] + (alpha_eff / alpha)(P[n+1] - P_e[n]): the equation of state's part
@@ -348,7 +349,22 @@ class MPSSimulation(ParticleSimulation):
         # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
         return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
 
-    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref, anchor=None, guess=None):
+    def poisson_start(self, pos, dt, n_new, G, target, unknown_mask):
+        """A start for the least squares min |G P - b|: P0 = c z, z the solution of eq 41's matrix A
+        (the Laplacian of eq 18, at ``pos``) for the normal equations' right side, A z = G^T b, and
+        c = (G z . b) / |G z|^2 the best scale. G^T G and A are both -lap on smooth fields up to a
+        constant, so P0 carries the smooth, long part of the answer that Jacobi-CG on G^T G takes
+        ~N^0.3 iterations to build (557 / 916 / 1321 at 7 k / 24 k / 88 k particles), and A's
+        solve (MIC or multigrid) does not grow with N; the CG is left the short modes."""
+        rhs = np.zeros(self.n)
+        rhs[unknown_mask] = G.rmatvec(target)
+        z, _ = self.solve_poisson(pos, dt, n_new, rhs, np.zeros(self.n), "ppe_iterations")
+        z = z[unknown_mask]
+        gz = G @ z
+        gg = float(np.vdot(gz, gz))
+        return z * (float(np.vdot(gz, target)) / gg) if gg > 0 else z
+
+    def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref, anchor=None, guess=None, start="reference"):
         """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
         U[n+1], P = 0 on the free surface of U[n+1]: the least-squares solution of the seed's
         modified time-difference N-S equation (section 25, after eq 42; section 26) less eq 42,
@@ -364,14 +380,16 @@ class MPSSimulation(ParticleSimulation):
         particles' values) towards p_ref. The momentum residual |G P + (rho0/tau) V'| / |(rho0/tau) V'|
         of p_ref and of P[n+1] is kept in stats ("real_pressure_residual_ref" / "_new"). ``guess``
         (per particle): the CG's start for P - p_ref (the step passes the last step's P[n] - P*[n]:
-        4 fewer iterations of 26 on dam_break_2d); zero by default."""
+        4 fewer iterations of 26 on dam_break_2d); zero by default. ``start = "poisson"``: the
+        reference is ``poisson_start`` instead of ``p_ref`` (the rest start)."""
         s = self.case.solver
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_new)
         unknown_mask, unknown, m = self.number_unknowns(surface)
         G = self.gradient_matrix(pos, unknown, m, surface)
-        x_ref = p_ref[unknown_mask]
         target = -(self.rho0 / dt) * dv[self.fluid]
+        x_ref = p_ref[unknown_mask] if start == "reference" else self.poisson_start(pos, dt, n_new, G, target,
+                                                                                     unknown_mask)
         anchor = s.real_pressure_anchor if anchor is None else anchor
         damp2 = anchor ** 2 * float(G.column_norms2().sum()) / max(m, 1)
         self.timers["real_pressure_assembly"] = self.timers.get("real_pressure_assembly", 0.0) + _time.perf_counter() - t
@@ -549,9 +567,10 @@ class MPSSimulation(ParticleSimulation):
             ptr, end, idx = self._near(pos)
         n_star = op.number_density(pos, ptr, end, idx, self.re_n, self.period)
         self.timers["operators"] += _time.perf_counter() - t
-        p, surface = self.pressure_equation(pos, vel, dt, n_star, self.pressure)  # warm start: last P
         if s.compressibility_form == "state" and s.compressibility_start == "rest" and self.step_count == 0:
-            p, surface = self.rest_pressure(pos, vel, dt, n_star, p)
+            p, surface = self.rest_pressure(pos, vel, dt, n_star)
+        else:
+            p, surface = self.pressure_equation(pos, vel, dt, n_star, self.pressure)  # warm start: last P
         dv = self.correction(pos, p, dt, surface)
         f = self.fluid
         dv[~f] = 0.0
