@@ -160,7 +160,9 @@ def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
     gp = G @ x
     want = op.gradient_renormalised(pos, phi, *nl.full, re, coef, every, renorm, np.zeros(2))
     want += op.gradient(pos, phi, *nl.full, re, coef, every, ~renorm, np.zeros(2), False)
-    assert np.abs(gp - want).max() < 1e-9 * np.abs(want).max()
+    # the entries are stored in float32 (rounding 6e-8 of each, summed over a row's ~20 entries);
+    # a wrong entry or a missed neighbour is an O(1) error
+    assert np.abs(gp - want).max() < 1e-6 * np.abs(want).max()
     # the transpose, the column norms and the CSR form are the same matrix
     A = G.tocsr()
     assert np.abs(A @ x - gp.ravel()).max() < 1e-12 * np.abs(gp).max()

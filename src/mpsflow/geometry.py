@@ -36,6 +36,24 @@ def _lattice(lo: np.ndarray, n: np.ndarray, l0: float) -> np.ndarray:
     return np.column_stack([g.ravel() for g in grids])
 
 
+def _lattice_shell(lo: np.ndarray, n: np.ndarray, first: np.ndarray, n_in: np.ndarray, l0: float) -> np.ndarray:
+    """The points of ``_lattice(lo, n, l0)`` whose index lies outside [first, first + n_in) on
+    some axis, in the same order, without the whole lattice: built slab by slab (by the first
+    axis where the index is outside). A 1.3 M-particle tank's lattice is 7.9 M points, and its
+    temporaries peaked at 600 MB where its walls are 32 k."""
+    dim = len(n)
+    slabs = []
+    for a in range(dim):
+        ranges = [np.arange(first[b], first[b] + n_in[b]) for b in range(a)]
+        ranges.append(np.concatenate([np.arange(0, first[a]), np.arange(first[a] + n_in[a], n[a])]))
+        ranges += [np.arange(n[b]) for b in range(a + 1, dim)]
+        grids = np.meshgrid(*ranges, indexing="ij")
+        slabs.append(np.column_stack([g.ravel() for g in grids]))
+    index = np.concatenate(slabs).astype(np.int64)
+    index = index[np.argsort(np.ravel_multi_index(index.T, tuple(int(k) for k in n)), kind="stable")]
+    return np.column_stack([lo[a] + (index[:, a] + 0.5) * l0 for a in range(dim)])
+
+
 def _count(lo, hi, l0) -> np.ndarray:
     return np.maximum(np.rint((np.asarray(hi) - np.asarray(lo)) / l0).astype(np.int64), 0)
 
@@ -57,7 +75,7 @@ def tank_walls(lo, hi, l0, wall_layers: int, dummy_layers: int, open_top: bool, 
     n = np.where(per, n_in, n_in + 2 * layers)
     if open_top and not per[-1]:
         n[-1] = n_in[-1] + layers
-    pts = _lattice(outer_lo, n, l0)
+    pts = _lattice_shell(outer_lo, n, np.where(per, 0, layers), n_in, l0)
     # layer index: how many lattice steps outside the inner box (Chebyshev distance)
     below = np.where(per, 0.0, (lo - pts) / l0)
     above = np.where(per, 0.0, (pts - hi) / l0)

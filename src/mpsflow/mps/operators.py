@@ -475,7 +475,7 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
     dim = pos.shape[1]
     cap = start[nr]
     col = np.zeros(cap, np.int32)  # unknowns < 2^31; 4 B an entry less at 1.3 M particles
-    val = np.zeros((cap, dim))
+    val = np.zeros((cap, dim), np.float32)  # float32: 8 B an entry less; the products sum in float64
     stop = np.empty(nr, np.int64)
     for r in nb.prange(nr):
         i = rows[r]

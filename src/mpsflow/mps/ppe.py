@@ -981,7 +981,11 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
 
 class BlockRows:
     """A sparse matrix of ``dim``-vector rows (the gradient model of ``operators.gradient_matrix_blocks``:
-    one row of dim entries per fluid particle) over m columns, applied without being assembled."""
+    one row of dim entries per fluid particle) over m columns, applied without being assembled.
+    Columns int32 and entries float32 (12 B an entry in 2D, against 24 B in int64 / float64: the
+    real pressure's matrix was ~0.5 GB of the 1.3 M-particle step's peak); the products sum in
+    float64. The stored entries change P[n+1] by ~4e-6 of its range over 100 steps of
+    dam_break_2d, against 7e-4 for the CG tolerance 1e-6 -> 1e-7."""
 
     def __init__(self, col, val, start, stop, m):
         self.col, self.val, self.start, self.stop, self.m = col, val, start, stop, m
@@ -1008,7 +1012,8 @@ class BlockRows:
         r = np.repeat(np.arange(nr), lens)
         rows = (dim * r[:, None] + np.arange(dim)).ravel()
         cols = np.repeat(self.col[keep], dim)
-        return sp.csr_matrix((self.val[keep].ravel(), (rows, cols)), shape=(dim * nr, self.m))
+        # float64: the same matrix as the stored float32 entries, with products in double precision
+        return sp.csr_matrix((self.val[keep].astype(np.float64).ravel(), (rows, cols)), shape=(dim * nr, self.m))
 
 
 def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=None):

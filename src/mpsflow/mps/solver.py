@@ -349,20 +349,24 @@ class MPSSimulation(ParticleSimulation):
         # -tau^2 lap P = rho0 tau div V'  (the scaled form of eq 41's matrix)
         return self.solve_poisson(pos, dt, n_new, self.rho0 * dt * div, x0, "real_pressure_iterations")
 
-    def poisson_start(self, pos, dt, n_new, G, target, unknown_mask):
+    def poisson_start(self, pos, dt, n_new, target, unknown, m, surface):
         """A start for the least squares min |G P - b|: P0 = c z, z the solution of eq 41's matrix A
         (the Laplacian of eq 18, at ``pos``) for the normal equations' right side, A z = G^T b, and
         c = (G z . b) / |G z|^2 the best scale. G^T G and A are both -lap on smooth fields up to a
         constant, so P0 carries the smooth, long part of the answer that Jacobi-CG on G^T G takes
         ~N^0.3 iterations to build (557 / 916 / 1321 at 7 k / 24 k / 88 k particles), and A's
-        solve (MIC or multigrid) does not grow with N; the CG is left the short modes."""
+        solve (MIC or multigrid) does not grow with N; the CG is left the short modes. G is built
+        again after A's solve rather than kept through it (at 1.3 M particles each is ~0.4 GB).
+        Returns (P0 on the unknowns, G)."""
+        mask = unknown >= 0
         rhs = np.zeros(self.n)
-        rhs[unknown_mask] = G.rmatvec(target)
+        rhs[mask] = self.gradient_matrix(pos, unknown, m, surface).rmatvec(target)
         z, _ = self.solve_poisson(pos, dt, n_new, rhs, np.zeros(self.n), "ppe_iterations")
-        z = z[unknown_mask]
+        z = z[mask]
+        G = self.gradient_matrix(pos, unknown, m, surface)
         gz = G @ z
         gg = float(np.vdot(gz, gz))
-        return z * (float(np.vdot(gz, target)) / gg) if gg > 0 else z
+        return (z * (float(np.vdot(gz, target)) / gg) if gg > 0 else z), G
 
     def real_pressure_least_squares(self, pos, dv, dt, n_new, p_ref, anchor=None, guess=None, start="reference"):
         """P[n+1] minimising sum_i |<grad P>_i + (rho0/tau) V'_i|^2 over the fluid particles at
@@ -386,10 +390,12 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         surface = self.detect_surface(pos, n_new)
         unknown_mask, unknown, m = self.number_unknowns(surface)
-        G = self.gradient_matrix(pos, unknown, m, surface)
         target = -(self.rho0 / dt) * dv[self.fluid]
-        x_ref = p_ref[unknown_mask] if start == "reference" else self.poisson_start(pos, dt, n_new, G, target,
-                                                                                     unknown_mask)
+        if start == "poisson":
+            x_ref, G = self.poisson_start(pos, dt, n_new, target, unknown, m, surface)
+        else:
+            G = self.gradient_matrix(pos, unknown, m, surface)
+            x_ref = p_ref[unknown_mask]
         anchor = s.real_pressure_anchor if anchor is None else anchor
         damp2 = anchor ** 2 * float(G.column_norms2().sum()) / max(m, 1)
         self.timers["real_pressure_assembly"] = self.timers.get("real_pressure_assembly", 0.0) + _time.perf_counter() - t
@@ -577,6 +583,7 @@ class MPSSimulation(ParticleSimulation):
         vel[f] += dv[f]  # eq 25
         pos[f] += dt * dv[f]  # eqs 25, 27
         e = self.strain(pos, vel, dt) if s.shifting_strain > 0 else None
+        ptr = end = idx = None  # the particles moved: let the old lists go before a rebuild (~180 MB at 1.3 M)
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
             ptr, end, idx = self._near(pos)
             self.stabilize(pos, vel, dt, ptr, end, idx, surface)
