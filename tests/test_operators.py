@@ -153,8 +153,9 @@ def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
     ptr, end, idx = nl.full
     start = np.concatenate([[0], np.cumsum(end - ptr[:n] + 1)]).astype(np.int64)
     m = int((~surface).sum())
-    col, val, stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, every, renorm,
-                                               np.zeros(2))
+    col, val = op.gradient_block_storage(int(start[-1]), 2)
+    stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, every, renorm,
+                                     np.zeros(2), col, val)
     G = BlockRows(col, val, start, stop, m)
     x = phi[~surface]
     gp = G @ x
@@ -183,8 +184,9 @@ def test_damped_least_squares_matches_the_dense_solution():
     ptr, end, idx = nl.full
     start = np.concatenate([[0], np.cumsum(end - ptr[:n] + 1)]).astype(np.int64)
     every = np.ones(n, bool)
-    col, val, stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, np.arange(n, dtype=np.int64), start,
-                                               np.arange(n, dtype=np.int64), every, every, np.zeros(2))
+    col, val = op.gradient_block_storage(int(start[-1]), 2)
+    stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, np.arange(n, dtype=np.int64), start,
+                                     np.arange(n, dtype=np.int64), every, every, np.zeros(2), col, val)
     G = BlockRows(col, val, start, stop, n)
     b, x_ref = rng.standard_normal((n, 2)), rng.standard_normal(n)
     A = G.tocsr().toarray()

@@ -42,39 +42,69 @@ def _cell_index(pos, lo, inv_cell, ncell, periodic):
 @nb.njit(cache=True)
 def _bin(cid, ncells):
     """Counting sort of particles by cell: (order, cell_start)."""
+    start = np.empty(ncells + 1, np.int64)
+    order = np.empty(cid.shape[0], np.int64)
+    _bin_into(cid, start, order)
+    return order, start
+
+
+def bin_by_cell(cid, ncells):
+    """``_bin`` with its arrays made by numpy (huge pages: the cell starts are 44 MB at 1.3 M
+    particles in 2D, a fresh mmap of 4 KB pages at every build as numba arrays)."""
+    start = np.empty(ncells + 1, np.int64)
+    order = np.empty(cid.shape[0], np.int64)
+    _bin_into(cid, start, order)
+    return order, start
+
+
+@nb.njit(cache=True)
+def _bin_into(cid, start, order):
+    """The counting sort of ``_bin`` into ``start`` (ncells + 1) and ``order`` (n): each cell's
+    particles in index order; ``start`` serves as the fill pointer, then is shifted back."""
     n = cid.shape[0]
-    start = np.zeros(ncells + 1, np.int64)
+    ncells = start.shape[0] - 1
+    start[:] = 0
     for i in range(n):
         start[cid[i] + 1] += 1
     for c in range(ncells):
         start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    order = np.empty(n, np.int64)
-    for i in range(n):
+    for i in range(n):  # start[c] runs to cell c's end, i.e. start[c + 1] before
         c = cid[i]
-        order[fill[c]] = i
-        fill[c] += 1
-    return order, start
+        order[start[c]] = i
+        start[c] += 1
+    for c in range(ncells, 0, -1):
+        start[c] = start[c - 1]
+    start[0] = 0
+
+
+def _pack_rows(rows, cnt, active, short):
+    """CSR list (ptr, idx, send) of the fixed-capacity rows ``rows[i, :cnt[i]]``, int32 indices; rows
+    of particles that are not ``active`` are left empty. With ``short`` each row holds first the
+    entries marked -1 - j by the search (the short list), then the others, each part in the
+    search's order, and ``send[i]`` ends row i's short part; without it ``send`` is ptr[1:].
+    The list is made by numpy (huge pages: as a numba array it was a fresh mmap of 4 KB pages at
+    every build, 37 k page faults at 1.3 M particles) and filled by ``_fill_packed``."""
+    n = cnt.shape[0]
+    ptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.where(active, cnt, 0), out=ptr[1:])
+    idx = np.empty(int(ptr[n]), np.int32)
+    send = _fill_packed(rows, ptr, idx, short)
+    return ptr, idx, (send if short else ptr[1:])
 
 
 @nb.njit(cache=True, parallel=True)
-def _pack_rows(rows, cnt, active, short):
-    """CSR list (ptr, idx) of the fixed-capacity rows ``rows[i, :cnt[i]]``, int32 indices; rows
-    of particles that are not ``active`` are left empty. With ``short`` each row holds first the
-    entries marked -1 - j by the search (the short list), then the others, each part in the
-    search's order, and ``send[i]`` ends row i's short part; without it ``send`` is ptr[1:]."""
-    n = cnt.shape[0]
-    ptr = np.zeros(n + 1, np.int64)
-    for i in range(n):
-        ptr[i + 1] = ptr[i] + (cnt[i] if active[i] else 0)
-    idx = np.empty(ptr[n], np.int32)
+def _fill_packed(rows, ptr, idx, short):
+    """idx[ptr[i]:ptr[i+1]] = row i of ``rows`` (the short part first with ``short``, see
+    ``_pack_rows``); returns send (each row's end of the short part; unused without ``short``)."""
+    n = ptr.shape[0] - 1
+    send = np.empty(n, np.int64)
     if not short:
         for i in nb.prange(n):
             p0 = ptr[i]
             for q in range(ptr[i + 1] - p0):
                 idx[p0 + q] = rows[i, q]
-        return ptr, idx, ptr[1:]
-    send = np.empty(n, np.int64)
+            send[i] = ptr[i + 1]
+        return send
     for i in nb.prange(n):
         p0 = ptr[i]
         m = ptr[i + 1] - p0
@@ -92,7 +122,7 @@ def _pack_rows(rows, cnt, active, short):
                 idx[b] = j
                 b += 1
         send[i] = p0 + s
-    return ptr, idx, send
+    return send
 
 
 class NeighborList:
@@ -149,7 +179,7 @@ class NeighborList:
         # per stencil row) into fixed-capacity rows, then packed into CSR; every particle is
         # "full" (lists every neighbour), inactive rows are emptied when packing
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
-        order, start = _bin(2 * cid, 2 * int(np.prod(self.ncell)))
+        order, start = bin_by_cell(2 * cid, 2 * int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
         if self._full.shape[0] != n:
             self._full = np.ones(n, np.bool_)
@@ -361,7 +391,7 @@ class FixedNeighborList:
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
         # sorted by (cell, not full): a stable sort, so with the fluid numbered first (geometry does)
         # the order is the plain cell order and the rows are the same as before this split
-        order, start = _bin(2 * cid + (~self.full), 2 * int(np.prod(self.ncell)))
+        order, start = bin_by_cell(2 * cid + (~self.full), 2 * int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
         cap = self.nbr.shape[1]
         if self.nbr.shape[0] != n:

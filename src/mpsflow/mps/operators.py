@@ -462,20 +462,25 @@ def divergence_renormalised(pos, u, ptr, end, idx, re, coef, src, dst, period):
     return out
 
 
+def gradient_block_storage(cap, dim):
+    """(col, val) for ``gradient_matrix_blocks``: cap int32 columns and (cap, dim) float32 entries."""
+    return np.empty(cap, np.int32), np.empty((cap, dim), np.float32)
+
+
 @nb.njit(cache=True, parallel=True)
-def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period):
+def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
     """The gradient of the velocity correction as a sparse matrix over the unknowns, in blocks: the
     renormalised model (``gradient_renormalised``: L_i times eq 19 with phi^_i = phi_i) on the rows
     with ``renorm[i]``, the plain eq 19 on the others. Row r belongs to particle i = rows[r];
     <grad P>_i = sum_k val[k, :] P[col[k]] over k in [start[r], stop[r]) (``start`` from the
     caller: each row has room for its neighbour list and its diagonal). Neighbours with
     unknown[j] < 0 hold P = 0 (free surface) and add only to the diagonal term, stored last.
-    Returns (col, val, stop)."""
+    Writes the entries into the caller's ``col`` (int32, >= start[-1] long: unknowns < 2^31, 4 B an
+    entry less at 1.3 M particles) and ``val`` (float32, (start[-1], dim): 8 B an entry less, the
+    products sum in float64), made by numpy so that they lie in huge pages (a numba array of this
+    size is a fresh mmap of 4 KB pages each step: 75 k page faults at 1.3 M particles). Returns stop."""
     nr = rows.shape[0]
     dim = pos.shape[1]
-    cap = start[nr]
-    col = np.zeros(cap, np.int32)  # unknowns < 2^31; 4 B an entry less at 1.3 M particles
-    val = np.zeros((cap, dim), np.float32)  # float32: 8 B an entry less; the products sum in float64
     stop = np.empty(nr, np.int64)
     for r in nb.prange(nr):
         i = rows[r]
@@ -522,7 +527,7 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
                 val[k, a] = diag[a]
             k += 1
         stop[r] = k
-    return col, val, stop
+    return stop
 
 
 @nb.njit(cache=True, parallel=True)
@@ -563,38 +568,50 @@ def _sum_chunks(buf):
     return out
 
 
+def scatter_buffer(m):
+    """The block products' workspace, one row of m per row chunk (SCATTER_CHUNKS), made by numpy
+    (huge pages) and reused over a solve's iterations: made inside each product it was a fresh
+    42 MB mmap per CG iteration at 1.3 M particles (306 k page faults a step, 0.7 s)."""
+    return np.empty((SCATTER_CHUNKS, m))
+
+
 @nb.njit(cache=True, parallel=True)
-def _scatter_columns(col, val, start, stop, y, m, squares):
+def _scatter_columns(col, val, start, stop, y, squares, buf):
     """sum over the entries k of each column c (row r) of val[k, :] . y[r, :], or of |val[k, :]|^2
-    with ``squares``: a scatter of each row chunk into a buffer of its own (SCATTER_CHUNKS)."""
+    with ``squares``: a scatter of each row chunk into a row of ``buf`` of its own
+    (SCATTER_CHUNKS x m, overwritten)."""
     nr = stop.shape[0]
     dim = val.shape[1]
-    buf = np.zeros((SCATTER_CHUNKS, m))
     for t in nb.prange(SCATTER_CHUNKS):
+        bt = buf[t]
+        bt[:] = 0.0
         lo, hi = _chunk_rows(nr, t)
         for r in range(lo, hi):
             for k in range(start[r], stop[r]):
                 s = 0.0
                 for a in range(dim):
                     s += val[k, a] * (val[k, a] if squares else y[r, a])
-                buf[t, col[k]] += s
+                bt[col[k]] += s
     return _sum_chunks(buf)
 
 
-def blocks_apply_transpose(col, val, start, stop, y, m):
-    """G^T y for the block matrix G of ``gradient_matrix_blocks`` over m columns (no column lists)."""
-    return _scatter_columns(col, val, start, stop, y, m, False)
+def blocks_apply_transpose(col, val, start, stop, y, m, buf=None):
+    """G^T y for the block matrix G of ``gradient_matrix_blocks`` over m columns (no column lists);
+    ``buf`` a ``scatter_buffer(m)`` to reuse."""
+    return _scatter_columns(col, val, start, stop, y, False, scatter_buffer(m) if buf is None else buf)
 
 
 @nb.njit(cache=True, parallel=True)
-def blocks_normal_apply(col, val, start, stop, x, damp2):
+def blocks_normal_apply(col, val, start, stop, x, damp2, buf):
     """G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
-    (G x)_r is formed and scattered back through the same entries at once."""
+    (G x)_r is formed and scattered back through the same entries at once (into ``buf``, a
+    ``scatter_buffer(m)``, overwritten)."""
     nr = stop.shape[0]
     dim = val.shape[1]
     m = x.shape[0]
-    buf = np.zeros((SCATTER_CHUNKS, m))
     for t in nb.prange(SCATTER_CHUNKS):
+        bt = buf[t]
+        bt[:] = 0.0
         lo, hi = _chunk_rows(nr, t)
         g = np.empty(dim)
         for r in range(lo, hi):
@@ -608,16 +625,17 @@ def blocks_normal_apply(col, val, start, stop, x, damp2):
                 s = 0.0
                 for a in range(dim):
                     s += val[k, a] * g[a]
-                buf[t, col[k]] += s
+                bt[col[k]] += s
     out = _sum_chunks(buf)
     for j in nb.prange(m):
         out[j] += damp2 * x[j]
     return out
 
 
-def blocks_column_norms2(col, val, start, stop, m):
+def blocks_column_norms2(col, val, start, stop, m, buf=None):
     """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (G as for ``blocks_apply``)."""
-    return _scatter_columns(col, val, start, stop, np.zeros((1, val.shape[1])), m, True)
+    return _scatter_columns(col, val, start, stop, np.zeros((1, val.shape[1])), True,
+                            scatter_buffer(m) if buf is None else buf)
 
 
 @nb.njit(cache=True, parallel=True)

@@ -19,7 +19,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..neighbors import min_image
-from .operators import blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply, weight_r2
+from .operators import (blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
+                        scatter_buffer, weight_r2)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -989,19 +990,25 @@ class BlockRows:
 
     def __init__(self, col, val, start, stop, m):
         self.col, self.val, self.start, self.stop, self.m = col, val, start, stop, m
+        self._buf = None  # the transposed products' workspace, made on first use, kept with G
+
+    def _workspace(self):
+        if self._buf is None:
+            self._buf = scatter_buffer(self.m)
+        return self._buf
 
     def __matmul__(self, x):
         return blocks_apply(self.col, self.val, self.start, self.stop, x)
 
     def rmatvec(self, y):
-        return blocks_apply_transpose(self.col, self.val, self.start, self.stop, y, self.m)
+        return blocks_apply_transpose(self.col, self.val, self.start, self.stop, y, self.m, self._workspace())
 
     def normal_apply(self, x, damp2=0.0):
         """G^T G x + damp2 x (one pass over the entries)."""
-        return blocks_normal_apply(self.col, self.val, self.start, self.stop, x, damp2)
+        return blocks_normal_apply(self.col, self.val, self.start, self.stop, x, damp2, self._workspace())
 
     def column_norms2(self):
-        return blocks_column_norms2(self.col, self.val, self.start, self.stop, self.m)
+        return blocks_column_norms2(self.col, self.val, self.start, self.stop, self.m, self._workspace())
 
     def tocsr(self):
         """The same matrix as scipy CSR, (dim * rows) x m (for tests and inspection)."""

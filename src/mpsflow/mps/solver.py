@@ -431,8 +431,9 @@ class MPSSimulation(ParticleSimulation):
             renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period)
         else:
             renorm = np.zeros(self.n, np.bool_)
-        col, val, stop = op.gradient_matrix_blocks(pos, ptr, end, idx, self.re_g, self.grad_coef, rows, start,
-                                                   unknown, self._carries_pressure, renorm, self.period)
+        col, val = op.gradient_block_storage(int(start[-1]), pos.shape[1])
+        stop = op.gradient_matrix_blocks(pos, ptr, end, idx, self.re_g, self.grad_coef, rows, start,
+                                         unknown, self._carries_pressure, renorm, self.period, col, val)
         return BlockRows(col, val, start, stop, m)
 
     def correction(self, pos, p, dt, surface=None):
