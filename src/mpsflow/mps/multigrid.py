@@ -300,12 +300,13 @@ class Hierarchy:
         ne = int(self.no[-1]) if self.levels > 1 else 0
         self.idx = np.empty(ne, np.int32)
         self.val = np.empty(ne)
+        self.chol = _dense_cholesky(ptrs[-1], idxs[-1], vals[-1])
         for l in range(1, self.levels):
             r0, r1, e0, e1 = self.ro[l], self.ro[l + 1], self.no[l - 1], self.no[l]
             _split_rows(ptrs[l], idxs[l], vals[l], e0, self.ptr[r0 + l:r1 + l + 1], self.idx[e0:e1],
                         self.val[e0:e1], self.mid[r0:r1], self.dinv[r0:r1])
+            ptrs[l] = idxs[l] = vals[l] = None  # copied: let the level's own arrays go (the set-up's peak)
         self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int32)
-        self.chol = _dense_cholesky(ptrs[-1], idxs[-1], vals[-1])
 
     def pcg(self, A, b, x, rtol, maxiter, omega0=None, omega=None, gamma=None):
         """CG on A x = b preconditioned by this hierarchy, x updated in place; (iterations, residual)."""
@@ -316,7 +317,7 @@ class Hierarchy:
     def apply(self, r, omega0=None, omega=None, gamma=None):
         """z = M^-1 r, one cycle (for tests and inspection)."""
         tot = int(self.ro[-1])
-        b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(tot)
+        b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(self.sizes[-1])
         m = self.sizes[0]
         b[:m] = r
         _cycle(self.ro, self.ptr, self.mid, self.idx0, self.val0, self.idx, self.val, self.dinv, self.agg, self.chol,
@@ -402,14 +403,14 @@ def _partitioned_rows(indptr, indices, data, ptr, mid, dinv):
 
 @nb.njit(cache=True)
 def _coarse_solve(chol, r0, n, b, x, t):
-    """x = A^-1 b on the coarsest level: L L^T x = b by two triangular solves."""
+    """x = A^-1 b on the coarsest level: L L^T x = b by two triangular solves (``t``: n long)."""
     for i in range(n):
         s = b[r0 + i]
         for j in range(i):
-            s -= chol[i, j] * t[r0 + j]
-        t[r0 + i] = s / chol[i, i]
+            s -= chol[i, j] * t[j]
+        t[i] = s / chol[i, i]
     for i in range(n - 1, -1, -1):
-        s = t[r0 + i]
+        s = t[i]
         for j in range(i + 1, n):
             s -= chol[j, i] * x[r0 + j]
         x[r0 + i] = s / chol[i, i]
@@ -518,7 +519,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
     tot = ro[ro.shape[0] - 1]
     wb = np.empty(tot)
     wx = np.empty(tot)
-    wt = np.empty(tot)
+    wt = np.empty(ro[ro.shape[0] - 1] - ro[ro.shape[0] - 2])  # the coarsest level's only
     r = wb[:m]  # the finest level's right side is CG's residual
     p = np.empty(m)
     q = np.empty(m)
