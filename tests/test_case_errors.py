@@ -95,3 +95,17 @@ def test_cases_command_lists_builtins(capsys):
     out = capsys.readouterr().out
     for name in ("dam_break_2d", "hydrostatic_2d", "dam_break_3d"):
         assert name in out
+
+
+def test_cli_study_runs_the_named_study_with_its_options(monkeypatch, capsys, tmp_path):
+    """`mpsflow study pressure` hands --quick/--out/--docs to the study; an unknown study is exit 2."""
+    import mpsflow.studies.pressure as study
+
+    seen = []
+    monkeypatch.setattr(study, "main", lambda argv: seen.append(argv) or 0)
+    assert main(["study", "pressure", "--quick", "--out", str(tmp_path / "o"), "--docs", str(tmp_path / "d")]) == 0
+    assert seen == [["--quick", "--out", str(tmp_path / "o"), "--docs", str(tmp_path / "d")]]
+    assert main(["study", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope" in err[0]
+    assert not (tmp_path / "o").exists()

@@ -1,5 +1,6 @@
-"""Command line: ``mpsflow cases`` and
-``mpsflow run CASE [--out DIR] [--set KEY=VALUE ...] [--force]`` / ``mpsflow run [CASE] --resume DIR``.
+"""Command line: ``mpsflow cases``,
+``mpsflow run CASE [--out DIR] [--set KEY=VALUE ...] [--force]`` / ``mpsflow run [CASE] --resume DIR``,
+``mpsflow bench [--quick]`` and ``mpsflow study pressure [--quick]``.
 
 Exit codes: 0 done, 2 bad input (case, output folder, checkpoint), 3 the simulation went
 wrong, 130 / 143 stopped by SIGINT / SIGTERM (after a checkpoint). Errors are one line.
@@ -37,6 +38,12 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="the smallest sizes, few steps (under two minutes)")
     b.add_argument("--json", default="runs/bench/bench.json", help="where to write the results")
     b.add_argument("--only", nargs="*", default=None, help="size labels to run, e.g. '2D 5k' '3D 30k'")
+    st = sub.add_parser("study", help="rerun a study and write its tables and plots to docs/")
+    st.add_argument("name", choices=["pressure"],
+                    help="pressure: the pressure study of docs/pressure-study.md (standard MPS and each improvement)")
+    st.add_argument("--quick", action="store_true", help="short runs (minutes), for a smoke check")
+    st.add_argument("--out", default="runs/pressure-study", help="where the runs go")
+    st.add_argument("--docs", default="docs", help="where the tables and plots go")
     return p
 
 
@@ -64,6 +71,10 @@ def main(argv=None) -> int:
 
             return bench_main((["--quick"] if args.quick else []) + ["--json", args.json]
                               + (["--only", *args.only] if args.only is not None else []))
+        if args.command == "study":
+            from .studies.pressure import main as study_main
+
+            return study_main((["--quick"] if args.quick else []) + ["--out", args.out, "--docs", args.docs])
         from .runner import RunInterrupted, load_input, resume, run
 
         progress = False if args.quiet else None

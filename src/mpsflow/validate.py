@@ -11,10 +11,12 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import math
+import os
 import platform
 import shutil
 from pathlib import Path
 
+import numba
 import numpy as np
 
 from . import load_case, run
@@ -66,7 +68,7 @@ def main(argv=None) -> int:
     today = _dt.date.today().isoformat()
     text = f"""# Validation of the MPS foundation
 
-Measured by `make validate` on {today}, {platform.machine()} ({platform.processor() or 'cpu'}), 2 cores.
+Measured by `make validate` on {today}, {platform.machine()} ({platform.processor() or 'cpu'}), {os.cpu_count()} cores, {numba.get_num_threads()} numba thread(s).
 MPS with the default scheme of `[solver]` (docs/pressure-study.md); the reported pressure is the real pressure P[n+1]
 (seed sections 25-26; P*, eq 41, is the field `pressure_temporal`).
 
