@@ -88,23 +88,22 @@ def _pack_rows(rows, cnt, active, short):
     ptr = np.zeros(n + 1, np.int64)
     np.cumsum(np.where(active, cnt, 0), out=ptr[1:])
     idx = np.empty(int(ptr[n]), np.int32)
-    send = _fill_packed(rows, ptr, idx, short)
-    return ptr, idx, (send if short else ptr[1:])
+    send = np.empty(n, np.int64) if short else ptr[1:]
+    _fill_packed(rows, ptr, idx, short, send)
+    return ptr, idx, send
 
 
 @nb.njit(cache=True, parallel=True)
-def _fill_packed(rows, ptr, idx, short):
-    """idx[ptr[i]:ptr[i+1]] = row i of ``rows`` (the short part first with ``short``, see
-    ``_pack_rows``); returns send (each row's end of the short part; unused without ``short``)."""
+def _fill_packed(rows, ptr, idx, short, send):
+    """idx[ptr[i]:ptr[i+1]] = row i of ``rows``; with ``short`` the short part first and ``send[i]``
+    its end (see ``_pack_rows``; ``send`` is not touched without it)."""
     n = ptr.shape[0] - 1
-    send = np.empty(n, np.int64)
     if not short:
         for i in nb.prange(n):
             p0 = ptr[i]
             for q in range(ptr[i + 1] - p0):
                 idx[p0 + q] = rows[i, q]
-            send[i] = ptr[i + 1]
-        return send
+        return
     for i in nb.prange(n):
         p0 = ptr[i]
         m = ptr[i + 1] - p0
@@ -122,7 +121,6 @@ def _fill_packed(rows, ptr, idx, short):
                 idx[b] = j
                 b += 1
         send[i] = p0 + s
-    return send
 
 
 class NeighborList:
