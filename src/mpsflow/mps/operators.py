@@ -595,10 +595,10 @@ def _scatter_columns(col, val, start, stop, y, squares, buf):
     return _sum_chunks(buf)
 
 
-def blocks_apply_transpose(col, val, start, stop, y, m, buf=None):
-    """G^T y for the block matrix G of ``gradient_matrix_blocks`` over m columns (no column lists);
-    ``buf`` a ``scatter_buffer(m)`` to reuse."""
-    return _scatter_columns(col, val, start, stop, y, False, scatter_buffer(m) if buf is None else buf)
+def blocks_apply_transpose(col, val, start, stop, y, buf):
+    """G^T y for the block matrix G of ``gradient_matrix_blocks`` (no column lists), its m columns
+    those of ``buf``, a ``scatter_buffer(m)`` (overwritten)."""
+    return _scatter_columns(col, val, start, stop, y, False, buf)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -632,10 +632,10 @@ def blocks_normal_apply(col, val, start, stop, x, damp2, buf):
     return out
 
 
-def blocks_column_norms2(col, val, start, stop, m, buf=None):
-    """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (G as for ``blocks_apply``)."""
-    return _scatter_columns(col, val, start, stop, np.zeros((1, val.shape[1])), True,
-                            scatter_buffer(m) if buf is None else buf)
+def blocks_column_norms2(col, val, start, stop, buf):
+    """sum_r |G[r, :, c]|^2 per column c: the diagonal of G^T G (G as for ``blocks_apply``; ``buf``
+    as for ``blocks_apply_transpose``)."""
+    return _scatter_columns(col, val, start, stop, np.zeros((1, val.shape[1])), True, buf)
 
 
 @nb.njit(cache=True, parallel=True)

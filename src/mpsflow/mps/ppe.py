@@ -1001,14 +1001,14 @@ class BlockRows:
         return blocks_apply(self.col, self.val, self.start, self.stop, x)
 
     def rmatvec(self, y):
-        return blocks_apply_transpose(self.col, self.val, self.start, self.stop, y, self.m, self._workspace())
+        return blocks_apply_transpose(self.col, self.val, self.start, self.stop, y, self._workspace())
 
     def normal_apply(self, x, damp2=0.0):
         """G^T G x + damp2 x (one pass over the entries)."""
         return blocks_normal_apply(self.col, self.val, self.start, self.stop, x, damp2, self._workspace())
 
     def column_norms2(self):
-        return blocks_column_norms2(self.col, self.val, self.start, self.stop, self.m, self._workspace())
+        return blocks_column_norms2(self.col, self.val, self.start, self.stop, self._workspace())
 
     def tocsr(self):
         """The same matrix as scipy CSR, (dim * rows) x m (for tests and inspection)."""
