@@ -198,6 +198,40 @@ def test_damped_least_squares_matches_the_dense_solution():
         assert np.linalg.norm(x - want) < 1e-8 * np.linalg.norm(want)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_block_products_and_damped_cg_match_the_dense_matrix(dim):
+    """The block products (written out for 2D and 3D) and the compiled damped CG, from zero and
+    from a start, on a random block matrix with rows of uneven length, against numpy's dense
+    algebra: (G^T G + d^2 I) x, G^T y, the column norms, and the damped least-squares solution."""
+    from mpsflow.mps.ppe import BlockRows, solve_damped_least_squares
+
+    rng = np.random.default_rng(dim)
+    nr, m = 60, 45
+    lens = rng.integers(0, 9, nr)
+    start = np.concatenate([[0], np.cumsum(lens + 2)]).astype(np.int64)  # rows with room to spare
+    stop = start[:-1] + lens
+    col, val = op.gradient_block_storage(int(start[-1]), dim)
+    for r in range(nr):  # distinct columns within a row, as in the gradient's rows
+        col[start[r]:start[r + 1]] = rng.choice(m, start[r + 1] - start[r], replace=False)
+    val[:] = rng.standard_normal(val.shape)
+    G = BlockRows(col, val, start, stop, m)
+    A = G.tocsr().toarray()
+    x, y = rng.standard_normal(m), rng.standard_normal((nr, dim))
+    assert np.abs(G @ x - (A @ x).reshape(nr, dim)).max() < 1e-12 * np.abs(A @ x).max()
+    assert np.abs(G.rmatvec(y) - A.T @ y.ravel()).max() < 1e-12 * np.abs(A.T @ y.ravel()).max()
+    assert np.abs(G.column_norms2() - (A ** 2).sum(0)).max() < 1e-12 * (A ** 2).sum(0).max()
+    want = A.T @ (A @ x) + 0.3 * x
+    assert np.abs(G.normal_apply(x, 0.3) - want).max() < 1e-12 * np.abs(want).max()
+    b, x_ref = rng.standard_normal((nr, dim)), rng.standard_normal(m)
+    d2 = 0.05 * (A ** 2).sum() / m
+    want = np.linalg.solve(A.T @ A + d2 * np.eye(m), A.T @ b.ravel() + d2 * x_ref)
+    for y0 in (None, rng.standard_normal(m)):
+        x, it, res = solve_damped_least_squares(G, b, x_ref, d2, 1e-12 * np.linalg.norm(A.T @ b.ravel()), 10 * m,
+                                                y0)
+        assert 0 < it < 10 * m
+        assert np.linalg.norm(x - want) < 1e-9 * np.linalg.norm(want)
+
+
 def test_dynamic_stabilization_restores_a_close_pair_and_conserves_momentum():
     """DS (Tsuruta, Khayyer & Gotoh 2013): a pair at 0.6 l0 is put at d_DS = 0.9 l0 in one step
     with equal and opposite velocity changes; a particle beyond d_DS is untouched."""

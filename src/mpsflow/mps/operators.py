@@ -601,34 +601,71 @@ def blocks_apply_transpose(col, val, start, stop, y, buf):
     return _scatter_columns(col, val, start, stop, y, False, buf)
 
 
+@nb.njit(cache=True, inline="always")
+def _normal_rows(col, val, start, stop, x, lo, hi, bt):
+    """bt[col[k]] += val[k, :] . (G x)_r over the rows lo..hi-1 and their entries k: the scatter of
+    ``blocks_normal_apply``, with (G x)_r held in scalars (2D and 3D written out: a dim-vector
+    made per chunk and indexed in the loop cost 2.3x the time of the whole product)."""
+    if val.shape[1] == 2:
+        for r in range(lo, hi):
+            g0 = 0.0
+            g1 = 0.0
+            for k in range(start[r], stop[r]):
+                xc = x[col[k]]
+                g0 += val[k, 0] * xc
+                g1 += val[k, 1] * xc
+            for k in range(start[r], stop[r]):
+                bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1
+    else:
+        for r in range(lo, hi):
+            g0 = 0.0
+            g1 = 0.0
+            g2 = 0.0
+            for k in range(start[r], stop[r]):
+                xc = x[col[k]]
+                g0 += val[k, 0] * xc
+                g1 += val[k, 1] * xc
+                g2 += val[k, 2] * xc
+            for k in range(start[r], stop[r]):
+                bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1 + val[k, 2] * g2
+
+
 @nb.njit(cache=True, parallel=True)
-def blocks_normal_apply(col, val, start, stop, x, damp2, buf):
-    """G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
-    (G x)_r is formed and scattered back through the same entries at once (into ``buf``, a
-    ``scatter_buffer(m)``, overwritten)."""
+def blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out):
+    """out = G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
+    (G x)_r is formed and scattered back through the same entries at once, each of the
+    SCATTER_CHUNKS row chunks into its row of ``buf`` (a ``scatter_buffer(m)``, overwritten), the
+    rows summed in chunk order (the same answer on any thread count). Returns p . out with
+    p = x, the CG's curvature, summed over fixed blocks in block order."""
     nr = stop.shape[0]
-    dim = val.shape[1]
     m = x.shape[0]
     for t in nb.prange(SCATTER_CHUNKS):
         bt = buf[t]
         bt[:] = 0.0
         lo, hi = _chunk_rows(nr, t)
-        g = np.empty(dim)
-        for r in range(lo, hi):
-            for a in range(dim):
-                g[a] = 0.0
-            for k in range(start[r], stop[r]):
-                xc = x[col[k]]
-                for a in range(dim):
-                    g[a] += val[k, a] * xc
-            for k in range(start[r], stop[r]):
-                s = 0.0
-                for a in range(dim):
-                    s += val[k, a] * g[a]
-                bt[col[k]] += s
-    out = _sum_chunks(buf)
-    for j in nb.prange(m):
-        out[j] += damp2 * x[j]
+        _normal_rows(col, val, start, stop, x, lo, hi, bt)
+    part = np.zeros(CHUNKS)
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        acc = 0.0
+        for j in range(lo, hi):
+            s = 0.0
+            for t in range(SCATTER_CHUNKS):
+                s += buf[t, j]
+            s += damp2 * x[j]
+            out[j] = s
+            acc += x[j] * s
+        part[c] = acc
+    total = 0.0
+    for c in range(CHUNKS):
+        total += part[c]
+    return total
+
+
+def blocks_normal_apply(col, val, start, stop, x, damp2, buf):
+    """G^T G x + damp2 x (``blocks_normal_apply_into`` into a new array)."""
+    out = np.empty(x.shape[0])
+    blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out)
     return out
 
 

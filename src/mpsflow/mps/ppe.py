@@ -19,8 +19,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..neighbors import min_image
-from .operators import (blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
-                        scatter_buffer, weight_r2)
+from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
+                        blocks_normal_apply_into, scatter_buffer, weight_r2)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -991,6 +991,7 @@ class BlockRows:
     def __init__(self, col, val, start, stop, m):
         self.col, self.val, self.start, self.stop, self.m = col, val, start, stop, m
         self._buf = None  # the transposed products' workspace, made on first use, kept with G
+        self._norms2 = None
 
     def _workspace(self):
         if self._buf is None:
@@ -1008,7 +1009,10 @@ class BlockRows:
         return blocks_normal_apply(self.col, self.val, self.start, self.stop, x, damp2, self._workspace())
 
     def column_norms2(self):
-        return blocks_column_norms2(self.col, self.val, self.start, self.stop, self._workspace())
+        """The diagonal of G^T G (computed once, kept with G)."""
+        if self._norms2 is None:
+            self._norms2 = blocks_column_norms2(self.col, self.val, self.start, self.stop, self._workspace())
+        return self._norms2
 
     def tocsr(self):
         """The same matrix as scipy CSR, (dim * rows) x m (for tests and inspection)."""
@@ -1023,37 +1027,98 @@ class BlockRows:
         return sp.csr_matrix((self.val[keep].astype(np.float64).ravel(), (rows, cols)), shape=(dim * nr, self.m))
 
 
+@nb.njit(cache=True, parallel=True)
+def _cg_update(y, r, p, q, dinv, a, part):
+    """One CG update of the damped least squares: y += a p, r -= a q, and over each of CHUNKS fixed
+    blocks part[c] = (r . z, r . r), z = dinv r (the caller sums the blocks in order: the same
+    answer on any thread count)."""
+    m = y.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        rz = 0.0
+        rr = 0.0
+        for j in range(lo, hi):
+            y[j] += a * p[j]
+            rj = r[j] - a * q[j]
+            r[j] = rj
+            rz += rj * (dinv[j] * rj)
+            rr += rj * rj
+        part[c, 0] = rz
+        part[c, 1] = rr
+
+
+@nb.njit(cache=True, parallel=True)
+def _cg_direction(p, r, dinv, beta):
+    """p = z + beta p with z = dinv r (Jacobi's preconditioned residual)."""
+    m = p.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for j in range(lo, hi):
+            p[j] = dinv[j] * r[j] + beta * p[j]
+
+
+@nb.njit(cache=True)
+def _damped_normal_cg(col, val, start, stop, rhs, dinv, damp2, y, from_zero, atol, maxiter, buf, r, p, q):
+    """Jacobi-preconditioned CG on (G^T G + damp2 I) y = rhs, G the block rows (col, val, start,
+    stop), from ``y`` (updated in place; ``from_zero``: y is 0, so the first residual is rhs),
+    until |r| <= atol; r, p, q are workspace vectors of G's m columns. The whole loop in one
+    compiled call: at 5 k particles the Python loop's numpy operations (about ten a CG
+    iteration) cost as much as the product itself. Returns (iterations, |r|); iterations = -1
+    on a breakdown (p . A p = 0)."""
+    m = rhs.shape[0]
+    part = np.zeros((CHUNKS, 2))
+    if from_zero:
+        r[:] = rhs
+    else:
+        blocks_normal_apply_into(col, val, start, stop, y, damp2, buf, q)
+        for j in range(m):
+            r[j] = rhs[j] - q[j]
+    p[:] = 0.0
+    rz = 0.0
+    rr = 0.0
+    for c in range(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        a = 0.0
+        b = 0.0
+        for j in range(lo, hi):
+            a += r[j] * (dinv[j] * r[j])
+            b += r[j] * r[j]
+        rz += a
+        rr += b
+    res = np.sqrt(rr)
+    beta = 0.0
+    it = 0
+    while res > atol and it < maxiter:
+        _cg_direction(p, r, dinv, beta)
+        pq = blocks_normal_apply_into(col, val, start, stop, p, damp2, buf, q)
+        if pq == 0.0:
+            return -1, res
+        _cg_update(y, r, p, q, dinv, rz / pq, part)
+        rz_new = 0.0
+        rr = 0.0
+        for c in range(CHUNKS):
+            rz_new += part[c, 0]
+            rr += part[c, 1]
+        res = np.sqrt(rr)
+        beta = rz_new / rz
+        rz = rz_new
+        it += 1
+    return it, res
+
+
 def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=None):
     """min |G x - b|^2 + damp2 |x - x_ref|^2 by Jacobi-preconditioned CG on the normal equations
     (G^T G + damp2 I) y = G^T (b - G x_ref), x = x_ref + y, matrix-free (two block products an
-    iteration, fused in ``BlockRows.normal_apply``), from y0 (default 0), stopping at
-    |residual| <= atol. Returns (x, iterations,
-    |residual|); a breakdown (p.Ap = 0) raises ZeroDivisionError as ``solve_spd`` does."""
+    iteration, fused in ``operators.blocks_normal_apply_into``; the loop compiled,
+    ``_damped_normal_cg``), from y0 (default 0), stopping at |residual| <= atol. Returns
+    (x, iterations, |residual|); a breakdown (p.Ap = 0) raises ZeroDivisionError as ``solve_spd``
+    does."""
     rhs = G.rmatvec(b - G @ x_ref)
     dinv = 1.0 / (G.column_norms2() + damp2)
-    if y0 is None:
-        y = np.zeros(G.m)
-        r = rhs
-    else:
-        y = y0.copy()
-        r = rhs - G.normal_apply(y, damp2)
-    z = dinv * r
-    p = z.copy()
-    rz = float(r @ z)
-    res = float(np.linalg.norm(r))
-    it = 0
-    while res > atol and it < maxiter:
-        q = G.normal_apply(p, damp2)
-        pq = float(p @ q)
-        if pq == 0.0:
-            raise ZeroDivisionError("p.Ap = 0 in the damped least-squares CG")
-        a = rz / pq
-        y += a * p
-        r = r - a * q
-        res = float(np.linalg.norm(r))
-        z = dinv * r
-        rz_new = float(r @ z)
-        p = z + (rz_new / rz) * p
-        rz = rz_new
-        it += 1
-    return x_ref + y, it, res
+    y = np.zeros(G.m) if y0 is None else np.array(y0, dtype=np.float64, copy=True)
+    r, p, q = np.empty(G.m), np.empty(G.m), np.empty(G.m)
+    it, res = _damped_normal_cg(G.col, G.val, G.start, G.stop, rhs, dinv, float(damp2), y, y0 is None, float(atol),
+                                int(maxiter), G._workspace(), r, p, q)
+    if it < 0:
+        raise ZeroDivisionError("p.Ap = 0 in the damped least-squares CG")
+    return x_ref + y, int(it), float(res)
