@@ -174,6 +174,25 @@ def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
         for i in range(lo, hi):
             if not dst[i]:
                 continue
+            if k == 2 and dim == 2:  # the 2D velocity's (the viscous term's) sums held in scalars
+                s0 = 0.0
+                s1 = 0.0
+                xi = pos[i, 0]
+                yi = pos[i, 1]
+                for q in range(ptr[i], end[i]):
+                    j = idx[q]
+                    if not src[j]:
+                        continue
+                    dx = min_image(pos[j, 0] - xi, period[0])
+                    dy = min_image(pos[j, 1] - yi, period[1])
+                    w = weight_r2(dx * dx + dy * dy, re)
+                    if w == 0.0:
+                        continue
+                    s0 += (phi[j, 0] - phi[i, 0]) * w
+                    s1 += (phi[j, 1] - phi[i, 1]) * w
+                out[i, 0] = s0 * coef
+                out[i, 1] = s1 * coef
+                continue
             for q in range(ptr[i], end[i]):
                 j = idx[q]
                 if not src[j]:
@@ -482,26 +501,100 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
     nr = rows.shape[0]
     dim = pos.shape[1]
     stop = np.empty(nr, np.int64)
-    for r in nb.prange(nr):
-        i = rows[r]
-        d = np.empty(dim)
-        lmat = np.zeros((dim, dim))
-        for a in range(dim):
-            lmat[a, a] = 1.0
-        if renorm[i]:
-            m = np.zeros((dim, dim))
-            for q in range(ptr[i], end[i]):
-                j = idx[q]
-                if not src[j]:
-                    continue
-                r2 = separation(pos, i, j, period, d)
-                w = weight(np.sqrt(r2), re)
-                if w == 0.0:
-                    continue
-                add_moment(m, d, w, r2, coef)
-            inverse_small(m, 1e-3, lmat)  # lmat stays I where m is near singular
-        diag = np.zeros(dim)
-        k = start[r]
+    nc = chunk_count(nr)
+    for c in nb.prange(nc):
+        d = np.empty(dim)  # scratch, one per block of rows (a heap allocation per row cost ~40% of the kernel)
+        lmat = np.empty((dim, dim))
+        m = np.empty((dim, dim))
+        diag = np.empty(dim)
+        lo, hi = chunk_range(c, nr, nc)
+        for r in range(lo, hi):
+            if dim == 2:
+                stop[r] = _gradient_block_row_2d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
+                                                 renorm[rows[r]], period, col, val)
+            else:
+                _gradient_block_row(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src, renorm, period,
+                                    col, val, d, lmat, m, diag, stop, r)
+    return stop
+
+
+@nb.njit(cache=True, inline="always")
+def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val):
+    """``_gradient_block_row`` in 2D with the moment matrix and its inverse in scalars; returns
+    the row's stop."""
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    l00 = 1.0
+    l01 = 0.0
+    l10 = 0.0
+    l11 = 1.0
+    if renorm:
+        m00 = 0.0
+        m01 = 0.0
+        m10 = 0.0
+        m11 = 0.0
+        for q in range(ptr[i], end[i]):
+            j = idx[q]
+            if not src[j]:
+                continue
+            dx = min_image(pos[j, 0] - xi, period[0])
+            dy = min_image(pos[j, 1] - yi, period[1])
+            r2 = dx * dx + dy * dy
+            w = weight(np.sqrt(r2), re)
+            if w == 0.0:
+                continue
+            # add_moment's terms in its order of operations (m01 and m10 may differ in the last bit)
+            m00 += coef * w * dx * dx / r2
+            m01 += coef * w * dx * dy / r2
+            m10 += coef * w * dy * dx / r2
+            m11 += coef * w * dy * dy / r2
+        det = m00 * m11 - m01 * m10
+        if det > 1e-3:  # as inverse_small: the identity where the moment matrix is near singular
+            l00 = m11 / det
+            l01 = -m01 / det
+            l10 = -m10 / det
+            l11 = m00 / det
+    g0 = 0.0
+    g1 = 0.0
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        r2 = dx * dx + dy * dy
+        w = weight(np.sqrt(r2), re)
+        if w == 0.0:
+            continue
+        f = coef * w / r2
+        e0 = l00 * dx + l01 * dy
+        e1 = l10 * dx + l11 * dy
+        g0 -= f * e0
+        g1 -= f * e1
+        if unknown[j] >= 0:
+            val[k, 0] = f * e0
+            val[k, 1] = f * e1
+            col[k] = unknown[j]
+            k += 1
+    if unknown[i] >= 0:
+        col[k] = unknown[i]
+        val[k, 0] = g0
+        val[k, 1] = g1
+        k += 1
+    return k
+
+
+@nb.njit(cache=True, inline="always")
+def _gradient_block_row(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val, d, lmat, m, diag,
+                        stop, r):
+    """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, with the scratch d, lmat,
+    m and diag; writes stop[r]."""
+    dim = pos.shape[1]
+    lmat[:, :] = 0.0
+    for a in range(dim):
+        lmat[a, a] = 1.0
+    if renorm[i]:
+        m[:, :] = 0.0
         for q in range(ptr[i], end[i]):
             j = idx[q]
             if not src[j]:
@@ -510,24 +603,34 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
             w = weight(np.sqrt(r2), re)
             if w == 0.0:
                 continue
-            f = coef * w / r2
-            for a in range(dim):
-                e = 0.0
-                for b in range(dim):
-                    e += lmat[a, b] * d[b]
-                diag[a] -= f * e
-                if unknown[j] >= 0:
-                    val[k, a] = f * e
+            add_moment(m, d, w, r2, coef)
+        inverse_small(m, 1e-3, lmat)  # lmat stays I where m is near singular
+    diag[:] = 0.0
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        r2 = separation(pos, i, j, period, d)
+        w = weight(np.sqrt(r2), re)
+        if w == 0.0:
+            continue
+        f = coef * w / r2
+        for a in range(dim):
+            e = 0.0
+            for b in range(dim):
+                e += lmat[a, b] * d[b]
+            diag[a] -= f * e
             if unknown[j] >= 0:
-                col[k] = unknown[j]
-                k += 1
-        if unknown[i] >= 0:
-            col[k] = unknown[i]
-            for a in range(dim):
-                val[k, a] = diag[a]
+                val[k, a] = f * e
+        if unknown[j] >= 0:
+            col[k] = unknown[j]
             k += 1
-        stop[r] = k
-    return stop
+    if unknown[i] >= 0:
+        col[k] = unknown[i]
+        for a in range(dim):
+            val[k, a] = diag[a]
+        k += 1
+    stop[r] = k
 
 
 @nb.njit(cache=True, parallel=True)
