@@ -20,6 +20,27 @@ def min_image(d, period):
     return d
 
 
+@nb.njit(cache=True, inline="always")
+def distance2(pos, i, j, period):
+    """|r_j - r_i|^2 (minimum image), summed over the axes in order; written out for 2D and 3D
+    (a loop over the axes kept the kernels that use it 10-30% slower)."""
+    dim = pos.shape[1]
+    if dim == 2:
+        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+        return dx * dx + dy * dy
+    if dim == 3:
+        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+        dz = min_image(pos[j, 2] - pos[i, 2], period[2])
+        return dx * dx + dy * dy + dz * dz
+    r2 = 0.0
+    for a in range(dim):
+        d = min_image(pos[j, a] - pos[i, a], period[a])
+        r2 += d * d
+    return r2
+
+
 @nb.njit(cache=True, parallel=True)
 def _cell_index(pos, lo, inv_cell, ncell, periodic):
     n, dim = pos.shape

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..neighbors import min_image
+from ..neighbors import distance2, min_image
 
 
 @nb.njit(cache=True, inline="always")
@@ -97,6 +97,12 @@ def add_moment(m, d, w, r2, coef):
 @nb.njit(cache=True, inline="always")
 def separation(pos, i, j, period, d):
     """d = r_j - r_i (minimum image, written into d); returns |d|^2."""
+    if d.shape[0] == 2:  # written out (the same operations in the same order)
+        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+        d[0] = dx
+        d[1] = dy
+        return dx * dx + dy * dy
     r2 = 0.0
     for a in range(d.shape[0]):
         dd = min_image(pos[j, a] - pos[i, a], period[a])
@@ -131,10 +137,7 @@ def number_density(pos, ptr, end, idx, re, period):
         s = 0.0
         for q in range(ptr[i], end[i]):
             j = idx[q]
-            r2 = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
+            r2 = distance2(pos, i, j, period)
             s += weight_r2(r2, re)
         out[i] = s
     return out
@@ -149,10 +152,7 @@ def neighbor_count(pos, ptr, end, idx, re, period):
         c = 0
         for q in range(ptr[i], end[i]):
             j = idx[q]
-            r2 = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
+            r2 = distance2(pos, i, j, period)
             if 0.0 < r2 < re * re:
                 c += 1
         out[i] = c
@@ -197,10 +197,7 @@ def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
                 j = idx[q]
                 if not src[j]:
                     continue
-                r2 = 0.0
-                for a in range(dim):
-                    d = min_image(pos[j, a] - pos[i, a], period[a])
-                    r2 += d * d
+                r2 = distance2(pos, i, j, period)
                 w = weight_r2(r2, re)
                 if w == 0.0:
                     continue
@@ -256,6 +253,40 @@ def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
     return out
 
 
+@nb.njit(cache=True, inline="always")
+def _gradient_2d(pos, phi, ptr, end, idx, re, coef, src, period, use_min, i, out):
+    """Row i of ``gradient`` (eq 19) in 2D with its sums in scalars (bitwise the same values)."""
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    ref = phi[i]
+    if use_min:
+        for q in range(ptr[i], end[i]):
+            j = idx[q]
+            if not src[j] or phi[j] >= ref:
+                continue
+            dx = min_image(pos[j, 0] - xi, period[0])
+            dy = min_image(pos[j, 1] - yi, period[1])
+            if dx * dx + dy * dy < re * re:
+                ref = phi[j]
+    g0 = 0.0
+    g1 = 0.0
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        r2 = dx * dx + dy * dy
+        w = weight_r2(r2, re)
+        if w == 0.0:
+            continue
+        f = (phi[j] - ref) * w / r2
+        g0 += f * dx
+        g1 += f * dy
+    out[i, 0] = coef * g0
+    out[i, 1] = coef * g1
+
+
 @nb.njit(cache=True, parallel=True)
 def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
     """Gradient model, seed eq 19: <grad phi>_i = (d/n0) sum_j (phi_j - phi^_i) r_ij / |r_ij|^2 w(r_ij).
@@ -274,16 +305,16 @@ def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
         for i in range(lo, hi):
             if not dst[i]:
                 continue
+            if dim == 2:
+                _gradient_2d(pos, phi, ptr, end, idx, re, coef, src, period, use_min, i, out)
+                continue
             ref = phi[i]
             if use_min:
                 for q in range(ptr[i], end[i]):
                     j = idx[q]
                     if not src[j] or phi[j] >= ref:
                         continue
-                    r2 = 0.0
-                    for a in range(dim):
-                        dd = min_image(pos[j, a] - pos[i, a], period[a])
-                        r2 += dd * dd
+                    r2 = distance2(pos, i, j, period)
                     if r2 < re * re:
                         ref = phi[j]
             g[:] = 0.0
@@ -307,6 +338,15 @@ def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
 def close_separation(pos, i, j, period, dist, e):
     """e = r_j - r_i (minimum image); returns |e| when 0 < |e| < dist, else 0 (the pair test of
     the collision model and of dynamic stabilisation)."""
+    if e.shape[0] == 2:  # 2D: e written only for a close pair (most are not)
+        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+        r2 = dx * dx + dy * dy
+        if r2 >= dist * dist or r2 == 0.0:
+            return 0.0
+        e[0] = dx
+        e[1] = dy
+        return np.sqrt(r2)
     r2 = separation(pos, i, j, period, e)
     if r2 >= dist * dist or r2 == 0.0:
         return 0.0
@@ -397,10 +437,7 @@ def neighbor_offset(pos, ptr, end, idx, re, src, dst, period):
                 j = idx[q]
                 if not src[j]:
                     continue
-                r2 = 0.0
-                for a in range(dim):
-                    d = min_image(pos[j, a] - pos[i, a], period[a])
-                    r2 += d * d
+                r2 = distance2(pos, i, j, period)
                 if r2 < re * re:
                     for a in range(dim):
                         s[a] += min_image(pos[j, a] - pos[i, a], period[a])
@@ -428,12 +465,18 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
                 j = idx[q]
                 if not src[j]:
                     continue
-                r2 = 0.0
-                dot = 0.0
-                for a in range(dim):
-                    d = min_image(pos[j, a] - pos[i, a], period[a])
-                    r2 += d * d
-                    dot += (u[j, a] - u[i, a]) * d
+                if dim == 2:  # written out (the same operations in the same order)
+                    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+                    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+                    r2 = dx * dx + dy * dy
+                    dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy
+                else:
+                    r2 = 0.0
+                    dot = 0.0
+                    for a in range(dim):
+                        d = min_image(pos[j, a] - pos[i, a], period[a])
+                        r2 += d * d
+                        dot += (u[j, a] - u[i, a]) * d
                 w = weight_r2(r2, re)
                 if w > 0.0:
                     s += dot * w / r2
@@ -867,6 +910,44 @@ def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
     return out
 
 
+@nb.njit(cache=True, inline="always")
+def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out):
+    """Row i of ``gradient_renormalised`` in 2D, its sums and the moment matrix held in scalars
+    (the same operations in the same order: bitwise the same values)."""
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    g0 = 0.0
+    g1 = 0.0
+    m00 = 0.0
+    m01 = 0.0
+    m10 = 0.0
+    m11 = 0.0
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        r2 = dx * dx + dy * dy
+        w = weight_r2(r2, re)
+        if w == 0.0:
+            continue
+        f = (phi[j] - phi[i]) * w / r2
+        g0 += f * dx
+        g1 += f * dy
+        m00 += coef * w * dx * dx / r2  # add_moment's terms, in its order of operations
+        m01 += coef * w * dx * dy / r2
+        m10 += coef * w * dy * dx / r2
+        m11 += coef * w * dy * dy / r2
+    det = m00 * m11 - m01 * m10
+    if det > 1e-3:  # inverse_small's test
+        out[i, 0] = coef * ((m11 / det) * g0 + (-m01 / det) * g1)
+        out[i, 1] = coef * ((-m10 / det) * g0 + (m00 / det) * g1)
+    else:
+        out[i, 0] = coef * g0
+        out[i, 1] = coef * g1
+
+
 @nb.njit(cache=True, parallel=True)
 def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """First-order corrected (renormalised) gradient model:
@@ -886,6 +967,9 @@ def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
         lo, hi = chunk_range(c, n, nc)
         for i in range(lo, hi):
             if not dst[i]:
+                continue
+            if dim == 2:
+                _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out)
                 continue
             g[:] = 0.0
             m[:, :] = 0.0
@@ -932,10 +1016,7 @@ def near_mask(pos, ptr, end, idx, re, marked, dst, period):
                 j = idx[q]
                 if not marked[j]:
                     continue
-                r2 = 0.0
-                for a in range(dim):
-                    dd = min_image(pos[j, a] - pos[i, a], period[a])
-                    r2 += dd * dd
+                r2 = distance2(pos, i, j, period)
                 if r2 < re * re:
                     out[i] = True
                     break

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..neighbors import min_image
+from ..neighbors import distance2, min_image
 from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
 
@@ -41,10 +41,7 @@ def _row_counts(pos, ptr, end, idx, re, unknown, period):
             uj = unknown[j]
             if uj < 0:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
+            r2 = distance2(pos, i, j, period)
             if 0.0 < r2 < re * re:  # as _fill: w(0) = 0, a coincident pair has no entry
                 c += 1
                 lo += uj < u
@@ -75,10 +72,7 @@ def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, ro
             uj = unknown[j]
             if uj < 0 and not dirichlet[j]:
                 continue
-            r2 = 0.0
-            for a in range(dim):
-                d = min_image(pos[j, a] - pos[i, a], period[a])
-                r2 += d * d
+            r2 = distance2(pos, i, j, period)
             w = weight_r2(r2, re)
             if w == 0.0:
                 continue
