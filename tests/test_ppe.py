@@ -307,19 +307,21 @@ def test_domain_split_separates_and_the_split_sweeps_solve(dam_break_sizes, f, m
     assert runs[0][1] <= 1.25 * runs[1][1]  # the split costs few iterations
 
 
-def test_auto_takes_mic_for_the_equation_of_state_matrix():
-    """preconditioner "auto": MIC at any size when eq 41's compressibility term is a sizable part
-    of the diagonal (the default's state form: the condition number is bounded independently of
-    N), else ppe.solve_spd's size rule (the nearly incompressible matrix)."""
-    from mpsflow.mps.solver import AUTO_MIC_DIAGONAL
+def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
+    """preconditioner "auto": Jacobi (MIC from AUTO_JACOBI_BELOW unknowns) when eq 41's
+    compressibility term is a sizable part of the diagonal (the default's state form: the
+    condition number is bounded independently of N), else ppe.solve_spd's size rule (the nearly
+    incompressible matrix)."""
+    from mpsflow.mps.solver import AUTO_JACOBI_BELOW, AUTO_MIC_DIAGONAL
 
-    for extra, want in (([], "mic"), (HARD, "auto")):
+    for extra, want in (([], "jacobi"), (HARD, "auto")):
         sim = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01"] + extra))
         sim.step(sim.stable_dt())
         dt = sim.stable_dt()
         diag_add, coef = sim.compressibility(dt) * sim.rho0, dt * dt * sim.lap_coef
         frac = diag_add / (coef * sim.n0_l)
-        assert (frac >= AUTO_MIC_DIAGONAL) == (want == "mic"), frac
-        assert sim.preconditioner_for(diag_add, coef) == want
+        assert (frac >= AUTO_MIC_DIAGONAL) == (want == "jacobi"), frac
+        assert sim.preconditioner_for(diag_add, coef, 5_000) == want
+        assert sim.preconditioner_for(diag_add, coef, AUTO_JACOBI_BELOW) == ("mic" if want == "jacobi" else want)
     forced = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01", 'solver.preconditioner="multigrid"']))
     assert forced.preconditioner_for(1.0, 1e-9) == "multigrid"  # a named preconditioner is kept

@@ -214,14 +214,60 @@ def _dot(a, b):
     return s
 
 
+@nb.njit(cache=True, parallel=True)
+def _matvec_dot_blocks(indptr, indices, data, p, q, part):
+    """q = A p (CSR) and part[c] = the sum of p_i q_i over the c-th of CHUNKS fixed row blocks."""
+    m = q.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        acc = 0.0
+        for i in range(lo, hi):
+            s = 0.0
+            for k in range(indptr[i], indptr[i + 1]):
+                s += data[k] * p[indices[k]]
+            q[i] = s
+            acc += p[i] * s
+        part[c] = acc
+
+
+@nb.njit(cache=True, parallel=True)
+def _jacobi_update(x, r, p, q, inv_d, alpha, part):
+    """x += alpha p, r -= alpha q, and part[c] = (r.r, r.z) over the c-th fixed block, z = inv_d r."""
+    m = x.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        rr = 0.0
+        rz = 0.0
+        for i in range(lo, hi):
+            x[i] += alpha * p[i]
+            ri = r[i] - alpha * q[i]
+            r[i] = ri
+            rr += ri * ri
+            rz += ri * (ri * inv_d[i])
+        part[c, 0] = rr
+        part[c, 1] = rz
+
+
+@nb.njit(cache=True, parallel=True)
+def _jacobi_direction(p, r, inv_d, beta):
+    """p = z + beta p, z = inv_d r."""
+    m = p.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for i in range(lo, hi):
+            p[i] = r[i] * inv_d[i] + beta * p[i]
+
+
 @nb.njit(cache=True)
 def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     """Conjugate gradients with a Jacobi preconditioner, from the initial guess ``x``.
 
     Stops when ||b - A x|| <= rtol ||b|| (recursive residual). Returns (iterations,
-    final relative residual). Serial, sums in a fixed order: the same result on any
-    thread count. Vector updates are fused into the matrix-vector product and the
-    dot products; the arithmetic is that of the textbook loop, term for term.
+    final relative residual). The product and the vector updates are parallel loops over
+    CHUNKS fixed row blocks whose partial sums are added in block order: the same result on
+    any thread count. Three parallel passes an iteration and no set-up, so where eq 41's
+    matrix is well conditioned (the state form's compressibility term on its diagonal) it
+    is the fastest solve on two cores (``MPSSimulation.preconditioner_for``).
     """
     m = b.shape[0]
     bnorm = np.sqrt(_dot(b, b))
@@ -232,45 +278,44 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     for i in range(m):
         inv_d[i] = 1.0 / data[diag_pos[i]]
     r = np.empty(m)
-    z = np.empty(m)
-    p = np.empty(m)
+    p = np.zeros(m)
     q = np.empty(m)
+    part = np.zeros((CHUNKS, 2))
+    _matvec_dot_blocks(indptr, indices, data, x, q, part[:, 0])
     rr = 0.0
     rz = 0.0
-    for i in range(m):
-        s = 0.0
-        for k in range(indptr[i], indptr[i + 1]):
-            s += data[k] * x[indices[k]]
-        ri = b[i] - s
-        r[i] = ri
-        zi = ri * inv_d[i]
-        z[i] = zi
-        p[i] = zi
-        rr += ri * ri
-        rz += ri * zi
+    for c in range(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        a = 0.0
+        z = 0.0
+        for i in range(lo, hi):
+            ri = b[i] - q[i]
+            r[i] = ri
+            a += ri * ri
+            z += ri * (ri * inv_d[i])
+        rr += a
+        rz += z
     res = np.sqrt(rr) / bnorm
+    beta = 0.0
     it = 0
+    pq_part = np.zeros(CHUNKS)
     while res > rtol and it < maxiter:
-        pq = _matvec_dot(indptr, indices, data, p, q)
+        _jacobi_direction(p, r, inv_d, beta)
+        _matvec_dot_blocks(indptr, indices, data, p, q, pq_part)
+        pq = 0.0
+        for c in range(CHUNKS):
+            pq += pq_part[c]
         alpha = rz / pq
+        _jacobi_update(x, r, p, q, inv_d, alpha, part)
         rr = 0.0
         rz_new = 0.0
-        for i in range(m):
-            x[i] += alpha * p[i]
-            ri = r[i] - alpha * q[i]
-            r[i] = ri
-            rr += ri * ri
-            zi = ri * inv_d[i]
-            z[i] = zi
-            rz_new += ri * zi
+        for c in range(CHUNKS):
+            rr += part[c, 0]
+            rz_new += part[c, 1]
         res = np.sqrt(rr) / bnorm
         it += 1
-        if res <= rtol:
-            break
         beta = rz_new / rz
         rz = rz_new
-        for i in range(m):
-            p[i] = z[i] + beta * p[i]
     return it, res
 
 

@@ -178,7 +178,7 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         x, it, res = self._without_breakdown(solve_spd, "pressure solve", A,
                                              diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
-                                             self.preconditioner_for(diag_add, coef), pos=pos[unknown_mask],
+                                             self.preconditioner_for(diag_add, coef, m), pos=pos[unknown_mask],
                                              spacing=self.l0)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
@@ -197,16 +197,17 @@ class MPSSimulation(ParticleSimulation):
             p[neg] = 0.0
         return p, surface
 
-    def preconditioner_for(self, diag_add, coef):
-        """``solver.preconditioner``, with "auto" resolved for this matrix: "mic" where the
-        compressibility term alpha rho0 is at least AUTO_MIC_DIAGONAL of a lattice row's
-        Laplacian diagonal (coef n0 = tau^2 2d / lambda): such a matrix's condition number is
-        bounded independently of N (below 1 + 2 / that fraction), so MIC's iterations do not grow
-        with N and multigrid's set-up does not pay. Otherwise "auto" (ppe.solve_spd: multigrid
-        from AUTO_MULTIGRID_FROM unknowns on)."""
+    def preconditioner_for(self, diag_add, coef, m=0):
+        """``solver.preconditioner``, with "auto" resolved for this matrix of ``m`` unknowns: where
+        the compressibility term alpha rho0 is at least AUTO_MIC_DIAGONAL of a lattice row's
+        Laplacian diagonal (coef n0 = tau^2 2d / lambda), such a matrix's condition number is
+        bounded independently of N (below 1 + 2 / that fraction), so no preconditioner's
+        iterations grow with N and the cheapest per iteration wins: "jacobi" (no set-up, three
+        parallel passes) below AUTO_JACOBI_BELOW unknowns, "mic" from there on. Otherwise "auto"
+        (ppe.solve_spd: multigrid from AUTO_MULTIGRID_FROM unknowns on)."""
         pc = self.case.solver.preconditioner
         if pc == "auto" and diag_add >= AUTO_MIC_DIAGONAL * coef * self.n0_l:
-            return "mic"
+            return "jacobi" if m < AUTO_JACOBI_BELOW else "mic"
         return pc
 
     def compressibility(self, dt):
@@ -649,6 +650,11 @@ class MPSSimulation(ParticleSimulation):
 # particles, the default's state form, fraction ~0.4, two threads): MIC 37 ms a solve (10-13
 # iterations), multigrid 90 ms; the absorbing form's 0.45e-9 1/Pa gives a fraction of ~1e-4
 AUTO_MIC_DIAGONAL = 0.01
+# ... and Jacobi below this many unknowns: captured dam_break_2d systems of the default scheme,
+# two threads, interleaved A/B (thirteenth session): 5.5 k unknowns, Jacobi 18 iterations against
+# MIC's 7-8, 0.44-0.63x MIC's time (MIC's ordering and set-up cost more than its iterations
+# save); 21 k unknowns, 28 against 10, 0.69x. Not measured beyond; MIC from there on
+AUTO_JACOBI_BELOW = 100_000
 
 
 def op_weight_l0(re, l0):
