@@ -111,6 +111,35 @@ def separation(pos, i, j, period, d):
     return r2
 
 
+@nb.njit(cache=True)
+def explicit_prediction(pos, vel, lap, gravity, nu, fluid, dt):
+    """Eqs 23-24 on the ``fluid`` particles, in place: V* = V[n] + tau (nu <lap V[n]> + g),
+    U* = U[n] + tau V* (``lap`` = <lap V[n]>, ignored when nu = 0). One compiled pass instead of
+    numpy's masked copies (about 0.7 ms a step at 7 k particles)."""
+    n, dim = pos.shape
+    for i in range(n):
+        if not fluid[i]:
+            continue
+        for a in range(dim):
+            acc = gravity[a] + nu * lap[i, a] if nu > 0.0 else gravity[a]
+            vel[i, a] += dt * acc
+            pos[i, a] += dt * vel[i, a]
+
+
+@nb.njit(cache=True)
+def apply_velocity_correction(pos, vel, dv, fluid, dt):
+    """Eqs 25 and 27 on the ``fluid`` particles, in place: V[n+1] = V* + V', U[n+1] = U* + tau V';
+    V' is set to 0 off the fluid."""
+    n, dim = pos.shape
+    for i in range(n):
+        for a in range(dim):
+            if fluid[i]:
+                vel[i, a] += dv[i, a]
+                pos[i, a] += dt * dv[i, a]
+            else:
+                dv[i, a] = 0.0
+
+
 def lattice_constants(dim: int, re: float, spacing: float = 1.0) -> tuple[float, float]:
     """Reference number density n0 = sum_j w(|r_j|) and lambda (seed eq 18) on a full lattice.
 
@@ -683,6 +712,16 @@ def blocks_apply(col, val, start, stop, x):
     dim = val.shape[1]
     out = np.zeros((nr, dim))
     for r in nb.prange(nr):
+        if dim == 2:  # the sums in scalars (the same operations in the same order)
+            g0 = 0.0
+            g1 = 0.0
+            for k in range(start[r], stop[r]):
+                xc = x[col[k]]
+                g0 += val[k, 0] * xc
+                g1 += val[k, 1] * xc
+            out[r, 0] = g0
+            out[r, 1] = g1
+            continue
         for k in range(start[r], stop[r]):
             xc = x[col[k]]
             for a in range(dim):
@@ -733,6 +772,21 @@ def _scatter_columns(col, val, start, stop, y, squares, buf):
         bt[:] = 0.0
         lo, hi = _chunk_rows(nr, t)
         for r in range(lo, hi):
+            if dim == 2:  # written out (the same operations in the same order)
+                y0 = 0.0 if squares else y[r, 0]
+                y1 = 0.0 if squares else y[r, 1]
+                for k in range(start[r], stop[r]):
+                    v0 = val[k, 0]
+                    v1 = val[k, 1]
+                    s = 0.0
+                    if squares:  # the products in float64, as below (the conditional there is float64)
+                        s += v0 * np.float64(v0)
+                        s += v1 * np.float64(v1)
+                    else:
+                        s += v0 * y0
+                        s += v1 * y1
+                    bt[col[k]] += s
+                continue
             for k in range(start[r], stop[r]):
                 s = 0.0
                 for a in range(dim):

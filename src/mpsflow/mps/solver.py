@@ -102,12 +102,9 @@ class MPSSimulation(ParticleSimulation):
         t = _time.perf_counter()
         vel = self.vel.copy()
         pos = self.pos.copy()
-        f = self.fluid
-        acc = np.broadcast_to(self.gravity, vel.shape).copy()
-        if self.nu > 0:
-            acc += self.nu * self.viscous_laplacian(ptr, end, idx)
-        vel[f] += dt * acc[f]
-        pos[f] += dt * vel[f]
+        lap = self.viscous_laplacian(ptr, end, idx) if self.nu > 0 else vel
+        op.explicit_prediction(pos, vel, lap, np.ascontiguousarray(self.gravity, dtype=np.float64), float(self.nu),
+                               self.fluid, dt)
         self.timers["operators"] += _time.perf_counter() - t
         return pos, vel
 
@@ -404,11 +401,12 @@ class MPSSimulation(ParticleSimulation):
         # the accuracy of a solve from zero to REAL_PRESSURE_TOLERANCE: relative to G^T b, not to the small rhs
         atol = REAL_PRESSURE_TOLERANCE * float(np.linalg.norm(G.rmatvec(target)))
         y0 = None if guess is None else guess[unknown_mask]
+        g_ref = G @ x_ref
         x, it, res = self._without_breakdown(solve_damped_least_squares, "real-pressure solve", G, target, x_ref,
-                                             damp2, atol, s.max_iterations, y0)
+                                             damp2, atol, s.max_iterations, y0, g_ref)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
         bn = max(float(np.linalg.norm(target)), 1e-300)
-        self.stats.setdefault("real_pressure_residual_ref", []).append(float(np.linalg.norm(G @ x_ref - target)) / bn)
+        self.stats.setdefault("real_pressure_residual_ref", []).append(float(np.linalg.norm(g_ref - target)) / bn)
         self.stats.setdefault("real_pressure_residual_new", []).append(float(np.linalg.norm(G @ x - target)) / bn)
         p = np.zeros(self.n)
         p[unknown_mask] = x
@@ -581,9 +579,7 @@ class MPSSimulation(ParticleSimulation):
             p, surface = self.pressure_equation(pos, vel, dt, n_star, self.pressure)  # warm start: last P
         dv = self.correction(pos, p, dt, surface)
         f = self.fluid
-        dv[~f] = 0.0
-        vel[f] += dv[f]  # eq 25
-        pos[f] += dt * dv[f]  # eqs 25, 27
+        op.apply_velocity_correction(pos, vel, dv, f, dt)  # eqs 25, 27
         e = self.strain(pos, vel, dt) if s.shifting_strain > 0 else None
         ptr = end = idx = None  # the particles moved: let the old lists go before a rebuild (~180 MB at 1.3 M)
         if s.dynamic_stabilization > 0 and s.dynamic_stabilization_stage == "after_correction":
