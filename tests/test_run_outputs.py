@@ -50,3 +50,37 @@ def test_python_api_returns_arrays_and_probes():
     assert res.pos.shape[1] == 2 and res.pressure.shape[0] == res.pos.shape[0]
     assert len(res.probes["time"]) == res.summary["steps"] + 1
     assert set(res.probes) == {"time", "bottom", "mid_depth"}
+
+
+def test_animation_has_one_frame_per_output_and_shows_the_particles(tmp_path, monkeypatch):
+    """io.movie.write_animation (the background drawn once, the particles blitted on it): an MP4
+    with one frame per output frame, each showing the particles where they are (the frame of a
+    block at the left and of one at the right differ there), and the GIF fallback without ffmpeg."""
+    import imageio_ffmpeg
+    from PIL import Image
+
+    from mpsflow.io.movie import write_animation
+
+    g = np.stack(np.meshgrid(np.linspace(0, 0.2, 20), np.linspace(0, 0.2, 20)), -1).reshape(-1, 2)
+    frames = [(0.0, g, g[:, 1] * 1e4, None), (0.1, g + [0.8, 0.0], g[:, 1] * 1e4, None),
+              (0.2, g + [0.4, 0.0], g[:, 1] * 1e4, None)]
+    path = write_animation(frames, tmp_path, title="t")
+    assert path.name == "animation.mp4"
+    r = imageio_ffmpeg.read_frames(str(path))
+    meta = next(r)
+    w, h = meta["size"]
+    imgs = [np.frombuffer(f, np.uint8).reshape(h, w, 3).astype(int) for f in r]
+    assert len(imgs) == 3
+    left, right = imgs[0][:, : w // 3].sum(), imgs[0][:, w // 3: 2 * w // 3].sum()
+    left1, right1 = imgs[1][:, : w // 3].sum(), imgs[1][:, w // 3: 2 * w // 3].sum()
+    # the first frame has its block (darker than the white background) on the left, the second not
+    assert left < left1 and abs(right - right1) < abs(left - left1)
+
+    def no_ffmpeg():
+        raise RuntimeError("no ffmpeg here")
+
+    monkeypatch.setattr(imageio_ffmpeg, "get_ffmpeg_exe", no_ffmpeg)
+    gif = write_animation(frames, tmp_path / "", stem="fallback")
+    assert gif.name == "fallback.gif"
+    with Image.open(gif) as im:
+        assert im.n_frames == 3

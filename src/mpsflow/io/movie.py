@@ -7,7 +7,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib import animation  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .atomic import atomic_path  # noqa: E402
@@ -38,34 +37,53 @@ def write_animation(frames, out_dir, stem="animation", title="", label="pressure
     ttl = ax.set_title(title)
     fig.tight_layout()
 
-    def update(k):
+    # the axes, colour bar and labels are drawn once; each frame restores that background and draws
+    # only the particles and the title on it (a full redraw of every frame cost ~0.25 s of the
+    # ~0.3 s a frame, 13 s of `make run`'s 51 frames)
+    sc.set_visible(False)
+    ttl.set_text("")
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    sc.set_visible(True)
+
+    def render(k):
         t, pts, val = frames[k][0], frames[k][1], frames[k][2]
+        fig.canvas.restore_region(background)
         sc.set_offsets(pts)
         sc.set_array(val)
         ttl.set_text(f"{title}  t = {t:.3f} s")
-        return sc, ttl
+        ax.draw_artist(sc)
+        ax.draw_artist(ttl)
+        return np.ascontiguousarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
 
-    anim = animation.FuncAnimation(fig, update, frames=len(frames), blit=False)
     try:
         import imageio_ffmpeg
 
-        matplotlib.rcParams["animation.ffmpeg_path"] = imageio_ffmpeg.get_ffmpeg_exe()
+        ffmpeg = imageio_ffmpeg.get_ffmpeg_exe()
+    except Exception:  # no usable ffmpeg: GIF
+        ffmpeg = None
+    if ffmpeg is not None:
         path = out_dir / f"{stem}.mp4"
-        writer = animation.FFMpegWriter(fps=fps, codec="libx264", extra_args=["-pix_fmt", "yuv420p"])
+        w, h = fig.canvas.get_width_height()
         with atomic_path(path) as tmp:
+            target = str(tmp) + ".mp4"
             try:
-                anim.save(str(tmp) + ".mp4", writer=writer)
-                Path(str(tmp) + ".mp4").replace(tmp)
+                gen = imageio_ffmpeg.write_frames(target, (w, h), fps=fps, codec="libx264", pix_fmt_in="rgb24",
+                                                  pix_fmt_out="yuv420p", macro_block_size=2, ffmpeg_log_level="error")
+                gen.send(None)
+                for k in range(len(frames)):
+                    gen.send(render(k))
+                gen.close()
+                Path(target).replace(tmp)
             finally:
-                Path(str(tmp) + ".mp4").unlink(missing_ok=True)
-    except Exception:  # no usable ffmpeg: fall back to GIF
+                Path(target).unlink(missing_ok=True)
+    else:
+        from PIL import Image
+
         path = out_dir / f"{stem}.gif"
+        images = [Image.fromarray(render(k)) for k in range(len(frames))]
         with atomic_path(path) as tmp:
-            try:
-                anim.save(str(tmp) + ".gif", writer=animation.PillowWriter(fps=fps))
-                Path(str(tmp) + ".gif").replace(tmp)
-            finally:
-                Path(str(tmp) + ".gif").unlink(missing_ok=True)
+            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=1000 / fps, loop=0)
     plt.close(fig)
     return path
 
