@@ -6,6 +6,7 @@ A method is a subclass of :class:`ParticleSimulation` that implements ``step(dt)
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
 from .errors import SimulationError
@@ -13,6 +14,42 @@ from .geometry import DUMMY, FLUID, WALL, build_particles, domain_bounds, initia
 from .mps.operators import weighted_average
 from .neighbors import NeighborList
 from .walls import BoxWalls
+
+
+@nb.njit(cache=True)
+def fastest(vel, mask):
+    """(|v| largest over the ``mask`` particles, its index; 0.0, -1 with none): the Courant
+    number's speed, three times a step, in one compiled pass instead of numpy's masked copies."""
+    best = -1.0
+    k = -1
+    for i in range(vel.shape[0]):
+        if not mask[i]:
+            continue
+        s = 0.0
+        for a in range(vel.shape[1]):
+            s += vel[i, a] * vel[i, a]
+        if s > best:
+            best = s
+            k = i
+    return (np.sqrt(best), k) if k >= 0 else (0.0, -1)
+
+
+@nb.njit(cache=True)
+def first_invalid(pos, vel, pressure, lo, hi, period):
+    """(0, i): particle i has a non-finite position, velocity or pressure; (1, i): particle i is
+    outside [lo, hi] along a non-periodic axis; (-1, -1): neither (the first such i)."""
+    n, dim = pos.shape
+    for i in range(n):
+        ok = np.isfinite(pressure[i])
+        for a in range(dim):
+            ok = ok and np.isfinite(pos[i, a]) and np.isfinite(vel[i, a])
+        if not ok:
+            return 0, i
+    for i in range(n):
+        for a in range(dim):
+            if period[a] == 0 and (pos[i, a] < lo[a] or pos[i, a] > hi[a]):
+                return 1, i
+    return -1, -1
 
 
 class ParticleSimulation:
@@ -70,7 +107,7 @@ class ParticleSimulation:
     def courant_dt(self) -> float:
         """dt = min(dt_max, C l0 / v_max), v_max over fluid particles (Courant condition)."""
         t = self.case.time
-        v = np.sqrt((self.vel[self.fluid] ** 2).sum(axis=1)).max() if self.n_fluid0 else 0.0
+        v = fastest(self.vel, self.fluid)[0]
         dt = t.dt_max if v == 0 else min(t.dt_max, t.courant * self.l0 / v)
         return dt
 
@@ -78,7 +115,7 @@ class ParticleSimulation:
         return self.courant_dt()
 
     def note_courant(self, dt: float) -> None:
-        v = np.sqrt((self.vel[self.fluid] ** 2).sum(axis=1)).max() if self.n_fluid0 else 0.0
+        v = fastest(self.vel, self.fluid)[0]
         self.max_courant = max(self.max_courant, v * dt / self.l0)
 
     # ------------------------------------------------------------------ probes
@@ -115,18 +152,14 @@ class ParticleSimulation:
     # ------------------------------------------------------------------ checks
     def check(self) -> None:
         """Stop with a clear message on NaN/Inf, a particle out of the domain, or lost fluid."""
-        bad = ~np.isfinite(self.pos).all(axis=1) | ~np.isfinite(self.vel).all(axis=1) | ~np.isfinite(self.pressure)
-        if bad.any():
-            i = int(np.flatnonzero(bad)[0])
+        what, i = first_invalid(self.pos, self.vel, np.ascontiguousarray(self.pressure, dtype=np.float64),
+                                np.asarray(self.lo, np.float64), np.asarray(self.hi, np.float64),
+                                np.asarray(self.period, np.float64))
+        if what == 0:
             raise SimulationError(
                 f"step {self.step_count}, t = {self.time:.6g} s: non-finite value at particle {self.ids[i]} "
                 f"(position {self.pos[i].tolist()}); hint: reduce time.courant or time.dt_max")
-        out = np.zeros(self.n, bool)
-        for a in range(self.dim):
-            if self.period[a] == 0:
-                out |= (self.pos[:, a] < self.lo[a]) | (self.pos[:, a] > self.hi[a])
-        if out.any():
-            i = int(np.flatnonzero(out)[0])
+        if what == 1:
             raise SimulationError(
                 f"step {self.step_count}, t = {self.time:.6g} s: particle {self.ids[i]} left the domain "
                 f"at {self.pos[i].tolist()} (domain {self.lo.tolist()}..{self.hi.tolist()}); hint: reduce time.courant")
@@ -145,10 +178,8 @@ class ParticleSimulation:
         model can follow)."""
         if not self.n_fluid0:
             return
-        f = np.flatnonzero(self.fluid)
-        speed = np.sqrt((self.vel[f] ** 2).sum(axis=1))
-        k = int(np.argmax(speed))
-        c = float(speed[k]) * dt / self.l0
+        v, i = fastest(self.vel, self.fluid)
+        c = float(v) * dt / self.l0
         limit = getattr(self.case.time, "courant_limit", self.courant_limit)
         if c > limit and getattr(self.case.time, "on_courant", "stop") == "warn":
             if not self.courant_exceeded:
@@ -160,11 +191,10 @@ class ParticleSimulation:
             self.courant_exceeded += 1
             return
         if c > limit:
-            i = int(f[k])
             raise SimulationError(
                 f"step {self.step_count}, t = {self.time:.6g} s: Courant number {c:.3g} above the limit "
                 f"{limit:g} at fluid particle {self.ids[i]} (position {self.pos[i].tolist()}, "
-                f"speed {speed[k]:.3g} m/s, dt = {dt:.3g} s); hint: reduce time.courant, time.dt_max or time.dt")
+                f"speed {v:.3g} m/s, dt = {dt:.3g} s); hint: reduce time.courant, time.dt_max or time.dt")
 
     def leaked(self) -> np.ndarray:
         """Fluid particles more than l0/2 beyond a tank wall's inner face or inside an obstacle."""
