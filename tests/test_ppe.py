@@ -325,3 +325,34 @@ def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
         assert sim.preconditioner_for(diag_add, coef, AUTO_JACOBI_BELOW) == ("mic" if want == "jacobi" else want)
     forced = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01", 'solver.preconditioner="multigrid"']))
     assert forced.preconditioner_for(1.0, 1e-9) == "multigrid"  # a named preconditioner is kept
+
+
+def test_block_summed_solves_give_the_same_bits_on_one_and_two_threads(systems):
+    """Jacobi-CG (eq 41) and the real pressure's damped least squares sum their dot products over
+    fixed blocks in block order: one and two numba threads give the same bits."""
+    import numba
+
+    from mpsflow.mps.operators import gradient_block_storage
+    from mpsflow.mps.ppe import BlockRows, solve_damped_least_squares
+
+    if numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("needs two numba threads")
+    A, dp, b, x0, xd = systems["dam_break_2d"]
+    rng = np.random.default_rng(5)
+    m, nr = A.shape[0], A.shape[0] // 2
+    start = np.arange(0, 9 * (nr + 1), 9).astype(np.int64)
+    col, val = gradient_block_storage(int(start[-1]), 2)
+    col[:] = rng.integers(0, m, len(col))
+    val[:] = rng.standard_normal(val.shape)
+    G = BlockRows(col, val, start, start[:-1] + 8, m)
+    tgt, ref = rng.standard_normal((nr, 2)), rng.standard_normal(m)
+    out = []
+    for threads in (1, 2):
+        numba.set_num_threads(threads)
+        out.append((ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "jacobi"),
+                    solve_damped_least_squares(G, tgt, ref, 0.1, 1e-8, 5000)))
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    (j1, l1), (j2, l2) = out
+    assert np.linalg.norm(j1[0] - xd) / np.linalg.norm(xd) < 1e-6
+    assert np.array_equal(j1[0], j2[0]) and j1[1:] == j2[1:]
+    assert np.array_equal(l1[0], l2[0]) and l1[1:] == l2[1:]
