@@ -103,6 +103,14 @@ def separation(pos, i, j, period, d):
         d[0] = dx
         d[1] = dy
         return dx * dx + dy * dy
+    if d.shape[0] == 3:
+        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+        dz = min_image(pos[j, 2] - pos[i, 2], period[2])
+        d[0] = dx
+        d[1] = dy
+        d[2] = dz
+        return dx * dx + dy * dy + dz * dz
     r2 = 0.0
     for a in range(d.shape[0]):
         dd = min_image(pos[j, a] - pos[i, a], period[a])
@@ -221,6 +229,24 @@ def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
                     s1 += (phi[j, 1] - phi[i, 1]) * w
                 out[i, 0] = s0 * coef
                 out[i, 1] = s1 * coef
+                continue
+            if k == 3 and dim == 3:  # the 3D velocity's
+                s0 = 0.0
+                s1 = 0.0
+                s2 = 0.0
+                for q in range(ptr[i], end[i]):
+                    j = idx[q]
+                    if not src[j]:
+                        continue
+                    w = weight_r2(distance2(pos, i, j, period), re)
+                    if w == 0.0:
+                        continue
+                    s0 += (phi[j, 0] - phi[i, 0]) * w
+                    s1 += (phi[j, 1] - phi[i, 1]) * w
+                    s2 += (phi[j, 2] - phi[i, 2]) * w
+                out[i, 0] = s0 * coef
+                out[i, 1] = s1 * coef
+                out[i, 2] = s2 * coef
                 continue
             for q in range(ptr[i], end[i]):
                 j = idx[q]
@@ -499,6 +525,12 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
                     dy = min_image(pos[j, 1] - pos[i, 1], period[1])
                     r2 = dx * dx + dy * dy
                     dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy
+                elif dim == 3:
+                    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+                    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+                    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
+                    r2 = dx * dx + dy * dy + dz * dz
+                    dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy + (u[j, 2] - u[i, 2]) * dz
                 else:
                     r2 = 0.0
                     dot = 0.0
