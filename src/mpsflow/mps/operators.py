@@ -737,6 +737,31 @@ def _gradient_block_row(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm
     stop[r] = k
 
 
+@nb.njit(cache=True)
+def compact_block_rows(col, val, start, stop):
+    """Move the rows of ``gradient_matrix_blocks`` together, in place: row r's entries to
+    start[r] = the sum of the rows' lengths before it, stop[r] its new end, start[-1] the total.
+    Each row was written into room for its whole short neighbour list (2.6x its entries in 3D,
+    1.6x in 2D); contiguous, the CG's products stream through 2.5x fewer cache lines (3D dam
+    break, 545 k entries: 0.41x the time of G^T G x; 2D: no change). Serial: a row never moves
+    up (its new start is at most its old one), so copying forward, row by row, is safe."""
+    nr = stop.shape[0]
+    dim = val.shape[1]
+    k = 0
+    for r in range(nr):
+        s0 = start[r]
+        n = stop[r] - s0
+        start[r] = k
+        if k != s0:
+            for q in range(n):
+                col[k + q] = col[s0 + q]
+                for a in range(dim):
+                    val[k + q, a] = val[s0 + q, a]
+        k += n
+        stop[r] = k
+    start[nr] = k
+
+
 @nb.njit(cache=True, parallel=True)
 def blocks_apply(col, val, start, stop, x):
     """(G x)[r, :] = sum_k val[k, :] x[col[k]]: the block matrix of ``gradient_matrix_blocks``."""

@@ -433,6 +433,7 @@ class MPSSimulation(ParticleSimulation):
         col, val = op.gradient_block_storage(int(start[-1]), pos.shape[1])
         stop = op.gradient_matrix_blocks(pos, ptr, end, idx, self.re_g, self.grad_coef, rows, start,
                                          unknown, self._carries_pressure, renorm, self.period, col, val)
+        op.compact_block_rows(col, val, start, stop)
         return BlockRows(col, val, start, stop, m)
 
     def correction(self, pos, p, dt, surface=None):
