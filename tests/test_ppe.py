@@ -312,7 +312,7 @@ def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
     compressibility term is a sizable part of the diagonal (the default's state form: the
     condition number is bounded independently of N), else ppe.solve_spd's size rule (the nearly
     incompressible matrix)."""
-    from mpsflow.mps.solver import AUTO_JACOBI_BELOW, AUTO_MIC_DIAGONAL
+    from mpsflow.mps.solver import AUTO_JACOBI_BELOW, AUTO_JACOBI_DIAGONAL, AUTO_MIC_DIAGONAL
 
     for extra, want in (([], "jacobi"), (HARD, "auto")):
         sim = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01"] + extra))
@@ -321,8 +321,12 @@ def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
         diag_add, coef = sim.compressibility(dt) * sim.rho0, dt * dt * sim.lap_coef
         frac = diag_add / (coef * sim.n0_l)
         assert (frac >= AUTO_MIC_DIAGONAL) == (want == "jacobi"), frac
+        assert frac >= AUTO_JACOBI_DIAGONAL or want != "jacobi", frac
         assert sim.preconditioner_for(diag_add, coef, 5_000) == want
         assert sim.preconditioner_for(diag_add, coef, AUTO_JACOBI_BELOW) == ("mic" if want == "jacobi" else want)
+        if want == "jacobi":  # between AUTO_MIC_DIAGONAL and AUTO_JACOBI_DIAGONAL: MIC
+            lattice = coef * sim.n0_l
+            assert sim.preconditioner_for(0.5 * (AUTO_MIC_DIAGONAL + AUTO_JACOBI_DIAGONAL) * lattice, coef, 5_000) == "mic"
     forced = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01", 'solver.preconditioner="multigrid"']))
     assert forced.preconditioner_for(1.0, 1e-9) == "multigrid"  # a named preconditioner is kept
 

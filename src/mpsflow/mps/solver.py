@@ -199,12 +199,15 @@ class MPSSimulation(ParticleSimulation):
         the compressibility term alpha rho0 is at least AUTO_MIC_DIAGONAL of a lattice row's
         Laplacian diagonal (coef n0 = tau^2 2d / lambda), such a matrix's condition number is
         bounded independently of N (below 1 + 2 / that fraction), so no preconditioner's
-        iterations grow with N and the cheapest per iteration wins: "jacobi" (no set-up, three
-        parallel passes) below AUTO_JACOBI_BELOW unknowns, "mic" from there on. Otherwise "auto"
-        (ppe.solve_spd: multigrid from AUTO_MULTIGRID_FROM unknowns on)."""
+        iterations grow with N. Where the fraction is AUTO_JACOBI_DIAGONAL or more (and below
+        AUTO_JACOBI_BELOW unknowns) "jacobi" (no set-up, three parallel passes an iteration) is
+        the faster, otherwise "mic". Elsewhere "auto" (ppe.solve_spd: multigrid from
+        AUTO_MULTIGRID_FROM unknowns on)."""
         pc = self.case.solver.preconditioner
-        if pc == "auto" and diag_add >= AUTO_MIC_DIAGONAL * coef * self.n0_l:
-            return "jacobi" if m < AUTO_JACOBI_BELOW else "mic"
+        lattice_diagonal = coef * self.n0_l
+        if pc == "auto" and diag_add >= AUTO_MIC_DIAGONAL * lattice_diagonal:
+            return "jacobi" if diag_add >= AUTO_JACOBI_DIAGONAL * lattice_diagonal and m < AUTO_JACOBI_BELOW \
+                else "mic"
         return pc
 
     def compressibility(self, dt):
@@ -647,10 +650,15 @@ class MPSSimulation(ParticleSimulation):
 # particles, the default's state form, fraction ~0.4, two threads): MIC 37 ms a solve (10-13
 # iterations), multigrid 90 ms; the absorbing form's 0.45e-9 1/Pa gives a fraction of ~1e-4
 AUTO_MIC_DIAGONAL = 0.01
-# ... and Jacobi below this many unknowns: captured dam_break_2d systems of the default scheme,
-# two threads, interleaved A/B (thirteenth session): 5.5 k unknowns, Jacobi 18 iterations against
-# MIC's 7-8, 0.44-0.63x MIC's time (MIC's ordering and set-up cost more than its iterations
-# save); 21 k unknowns, 28 against 10, 0.69x. Not measured beyond; MIC from there on
+# ... and Jacobi from this fraction on, below AUTO_JACOBI_BELOW unknowns. Measured (thirteenth
+# session, two threads, each step's system solved both ways, dam_break_2d): at 5.5 k unknowns the
+# fraction is 3.6% over the first 20 steps (Jacobi 42-47 iterations, MIC 12-14: 0.90-0.99x MIC's
+# time), 7-33% up to step 800 (17-35 against 7-11: 0.44-0.82x), 50-63% after the impact (12-13
+# against 6: 0.37-0.48x); at 21 k unknowns 1.1-1.9% over the first 15 steps (65-83 against
+# 18-21: 0.93-1.33x, so MIC there), 5-16% up to step 270 (23-39 against 9-12: 0.64-0.93x);
+# dam_break_3d, 33 k unknowns, one thread: 19 against 7, 0.51-0.56x. MIC's ordering and set-up
+# cost more than its fewer iterations save. Not measured beyond 33 k unknowns: MIC from 100 k on
+AUTO_JACOBI_DIAGONAL = 0.03
 AUTO_JACOBI_BELOW = 100_000
 
 
