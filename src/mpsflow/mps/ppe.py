@@ -231,31 +231,34 @@ def _matvec_dot_blocks(indptr, indices, data, p, q, part):
 
 
 @nb.njit(cache=True, parallel=True)
-def _jacobi_update(x, r, p, q, inv_d, alpha, part):
-    """x += alpha p, r -= alpha q, and part[c] = (r.r, r.z) over the c-th fixed block, z = inv_d r."""
-    m = x.shape[0]
+def _cg_update(y, r, p, q, dinv, a, part):
+    """One update of Jacobi-preconditioned CG (eq 41's ``pcg_jacobi``, the real pressure's
+    ``_damped_normal_cg``): y += a p, r -= a q, and over each of CHUNKS fixed blocks
+    part[c] = (r . z, r . r), z = dinv r (the caller sums the blocks in order: the same answer on
+    any thread count)."""
+    m = y.shape[0]
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        rr = 0.0
         rz = 0.0
-        for i in range(lo, hi):
-            x[i] += alpha * p[i]
-            ri = r[i] - alpha * q[i]
-            r[i] = ri
-            rr += ri * ri
-            rz += ri * (ri * inv_d[i])
-        part[c, 0] = rr
-        part[c, 1] = rz
+        rr = 0.0
+        for j in range(lo, hi):
+            y[j] += a * p[j]
+            rj = r[j] - a * q[j]
+            r[j] = rj
+            rz += rj * (dinv[j] * rj)
+            rr += rj * rj
+        part[c, 0] = rz
+        part[c, 1] = rr
 
 
 @nb.njit(cache=True, parallel=True)
-def _jacobi_direction(p, r, inv_d, beta):
-    """p = z + beta p, z = inv_d r."""
+def _cg_direction(p, r, dinv, beta):
+    """p = z + beta p with z = dinv r (Jacobi's preconditioned residual)."""
     m = p.shape[0]
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        for i in range(lo, hi):
-            p[i] = r[i] * inv_d[i] + beta * p[i]
+        for j in range(lo, hi):
+            p[j] = dinv[j] * r[j] + beta * p[j]
 
 
 @nb.njit(cache=True)
@@ -300,18 +303,18 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     it = 0
     pq_part = np.zeros(CHUNKS)
     while res > rtol and it < maxiter:
-        _jacobi_direction(p, r, inv_d, beta)
+        _cg_direction(p, r, inv_d, beta)
         _matvec_dot_blocks(indptr, indices, data, p, q, pq_part)
         pq = 0.0
         for c in range(CHUNKS):
             pq += pq_part[c]
         alpha = rz / pq
-        _jacobi_update(x, r, p, q, inv_d, alpha, part)
+        _cg_update(x, r, p, q, inv_d, alpha, part)
         rr = 0.0
         rz_new = 0.0
         for c in range(CHUNKS):
-            rr += part[c, 0]
-            rz_new += part[c, 1]
+            rz_new += part[c, 0]
+            rr += part[c, 1]
         res = np.sqrt(rr) / bnorm
         it += 1
         beta = rz_new / rz
@@ -1064,36 +1067,6 @@ class BlockRows:
         cols = np.repeat(self.col[keep], dim)
         # float64: the same matrix as the stored float32 entries, with products in double precision
         return sp.csr_matrix((self.val[keep].astype(np.float64).ravel(), (rows, cols)), shape=(dim * nr, self.m))
-
-
-@nb.njit(cache=True, parallel=True)
-def _cg_update(y, r, p, q, dinv, a, part):
-    """One CG update of the damped least squares: y += a p, r -= a q, and over each of CHUNKS fixed
-    blocks part[c] = (r . z, r . r), z = dinv r (the caller sums the blocks in order: the same
-    answer on any thread count)."""
-    m = y.shape[0]
-    for c in nb.prange(CHUNKS):
-        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        rz = 0.0
-        rr = 0.0
-        for j in range(lo, hi):
-            y[j] += a * p[j]
-            rj = r[j] - a * q[j]
-            r[j] = rj
-            rz += rj * (dinv[j] * rj)
-            rr += rj * rj
-        part[c, 0] = rz
-        part[c, 1] = rr
-
-
-@nb.njit(cache=True, parallel=True)
-def _cg_direction(p, r, dinv, beta):
-    """p = z + beta p with z = dinv r (Jacobi's preconditioned residual)."""
-    m = p.shape[0]
-    for c in nb.prange(CHUNKS):
-        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        for j in range(lo, hi):
-            p[j] = dinv[j] * r[j] + beta * p[j]
 
 
 @nb.njit(cache=True)
