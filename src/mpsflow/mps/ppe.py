@@ -251,6 +251,25 @@ def _cg_update(y, r, p, q, dinv, a, part):
         part[c, 1] = rr
 
 
+@nb.njit(cache=True)
+def _residual_dots(r, dinv):
+    """(r . z, r . r) with z = dinv r, summed over the CHUNKS fixed blocks of ``_cg_update`` in
+    block order (a CG's start)."""
+    m = r.shape[0]
+    rz = 0.0
+    rr = 0.0
+    for c in range(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        a = 0.0
+        b = 0.0
+        for j in range(lo, hi):
+            a += r[j] * (dinv[j] * r[j])
+            b += r[j] * r[j]
+        rz += a
+        rr += b
+    return rz, rr
+
+
 @nb.njit(cache=True, parallel=True)
 def _cg_direction(p, r, dinv, beta):
     """p = z + beta p with z = dinv r (Jacobi's preconditioned residual)."""
@@ -285,19 +304,9 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     q = np.empty(m)
     part = np.zeros((CHUNKS, 2))
     _matvec_dot_blocks(indptr, indices, data, x, q, part[:, 0])
-    rr = 0.0
-    rz = 0.0
-    for c in range(CHUNKS):
-        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        a = 0.0
-        z = 0.0
-        for i in range(lo, hi):
-            ri = b[i] - q[i]
-            r[i] = ri
-            a += ri * ri
-            z += ri * (ri * inv_d[i])
-        rr += a
-        rz += z
+    for i in range(m):
+        r[i] = b[i] - q[i]
+    rz, rr = _residual_dots(r, inv_d)
     res = np.sqrt(rr) / bnorm
     beta = 0.0
     it = 0
@@ -1086,17 +1095,7 @@ def _damped_normal_cg(col, val, start, stop, rhs, dinv, damp2, y, from_zero, ato
         for j in range(m):
             r[j] = rhs[j] - q[j]
     p[:] = 0.0
-    rz = 0.0
-    rr = 0.0
-    for c in range(CHUNKS):
-        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        a = 0.0
-        b = 0.0
-        for j in range(lo, hi):
-            a += r[j] * (dinv[j] * r[j])
-            b += r[j] * r[j]
-        rz += a
-        rr += b
+    rz, rr = _residual_dots(r, dinv)
     res = np.sqrt(rr)
     beta = 0.0
     it = 0
