@@ -308,40 +308,6 @@ def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
     return out
 
 
-@nb.njit(cache=True, inline="always")
-def _gradient_2d(pos, phi, ptr, end, idx, re, coef, src, period, use_min, i, out):
-    """Row i of ``gradient`` (eq 19) in 2D with its sums in scalars (bitwise the same values)."""
-    xi = pos[i, 0]
-    yi = pos[i, 1]
-    ref = phi[i]
-    if use_min:
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            if not src[j] or phi[j] >= ref:
-                continue
-            dx = min_image(pos[j, 0] - xi, period[0])
-            dy = min_image(pos[j, 1] - yi, period[1])
-            if dx * dx + dy * dy < re * re:
-                ref = phi[j]
-    g0 = 0.0
-    g1 = 0.0
-    for q in range(ptr[i], end[i]):
-        j = idx[q]
-        if not src[j]:
-            continue
-        dx = min_image(pos[j, 0] - xi, period[0])
-        dy = min_image(pos[j, 1] - yi, period[1])
-        r2 = dx * dx + dy * dy
-        w = weight_r2(r2, re)
-        if w == 0.0:
-            continue
-        f = (phi[j] - ref) * w / r2
-        g0 += f * dx
-        g1 += f * dy
-    out[i, 0] = coef * g0
-    out[i, 1] = coef * g1
-
-
 @nb.njit(cache=True, parallel=True)
 def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
     """Gradient model, seed eq 19: <grad phi>_i = (d/n0) sum_j (phi_j - phi^_i) r_ij / |r_ij|^2 w(r_ij).
@@ -359,9 +325,6 @@ def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
         lo, hi = chunk_range(c, n, nc)
         for i in range(lo, hi):
             if not dst[i]:
-                continue
-            if dim == 2:
-                _gradient_2d(pos, phi, ptr, end, idx, re, coef, src, period, use_min, i, out)
                 continue
             ref = phi[i]
             if use_min:
