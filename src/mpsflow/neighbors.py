@@ -22,23 +22,15 @@ def min_image(d, period):
 
 @nb.njit(cache=True, inline="always")
 def distance2(pos, i, j, period):
-    """|r_j - r_i|^2 (minimum image), summed over the axes in order; written out for 2D and 3D
-    (a loop over the axes kept the kernels that use it 10-30% slower)."""
-    dim = pos.shape[1]
-    if dim == 2:
-        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+    """|r_j - r_i|^2 (minimum image) in 2D or 3D, summed over the axes in order; written out (a
+    loop over the axes kept the kernels that use it 10-30% slower, and a loop kept as the other
+    dimensions' fallback cost about 1 s of compile in each kernel that inlines it)."""
+    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+    if pos.shape[1] == 2:
         return dx * dx + dy * dy
-    if dim == 3:
-        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
-        dz = min_image(pos[j, 2] - pos[i, 2], period[2])
-        return dx * dx + dy * dy + dz * dz
-    r2 = 0.0
-    for a in range(dim):
-        d = min_image(pos[j, a] - pos[i, a], period[a])
-        r2 += d * d
-    return r2
+    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
+    return dx * dx + dy * dy + dz * dz
 
 
 @nb.njit(cache=True, parallel=True)
@@ -211,8 +203,9 @@ class NeighborList:
         self.idx = np.zeros(0, np.int32)
         self.send = self.ptr[1:]
         rows = np.empty((n, self._cap), np.int32)
+        ps = pos[order]
         while True:
-            _fill_rows(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, self._full,
+            _fill_rows(pos, ps, cid, order, start, self.ncell, self.periodic, self.period, r2, self._full,
                        rows, self._cnt, self.reach, r2s)
             most = int(self._cnt.max()) if n else 0
             if most <= self._cap:
@@ -291,7 +284,7 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
 
 
 @nb.njit(cache=True, parallel=True)
-def _fill_rows(pos, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach, r2short=-1.0):
+def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach, r2short=-1.0):
     """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
     caller grows it and fills again). Particles are visited in cell order; ``order``/``start``
     sort them by (cell, not full): cell c holds order[start[2c]:start[2c+2]], its ``full``
@@ -299,13 +292,10 @@ def _fill_rows(pos, cid, order, start, ncell, periodic, period, r2max, full, nbr
     with the default -1: every entry is a plain index). A row i with ``full[i]`` lists every particle within
     r2max, scanning each stencil row as one contiguous run of the cell-sorted positions; one
     without lists only the ``full`` ones and scans only the full part of each cell (a wall
-    particle far from the fluid tests no candidate at all)."""
+    particle far from the fluid tests no candidate at all). ``ps`` = pos[order], the positions in
+    cell order (numpy's gather: a parallel copy loop here cost 1.3 s of compile)."""
     n, dim = pos.shape
     cap = nbr.shape[1]
-    ps = np.empty((n, dim))
-    for k in nb.prange(n):
-        for a in range(dim):
-            ps[k, a] = pos[order[k], a]
     # axes padded to 3: (a0, a1, last); cell id = (c0 n1 + c1) n_last + c_last
     n0 = ncell[0] if dim == 3 else 1
     n1 = ncell[dim - 2] if dim >= 2 else 1
@@ -416,8 +406,9 @@ class FixedNeighborList:
         if self.nbr.shape[0] != n:
             self.nbr = np.empty((n, cap), np.int32)
             self.cnt = np.empty(n, np.int32)
+        ps = pos[order]
         while True:
-            _fill_rows(pos, cid, order, start, self.ncell, self.periodic, self.period, r2, self.full,
+            _fill_rows(pos, ps, cid, order, start, self.ncell, self.periodic, self.period, r2, self.full,
                        self.nbr, self.cnt, self.reach)
             most = int(self.cnt.max()) if n else 0
             if most <= self.nbr.shape[1]:

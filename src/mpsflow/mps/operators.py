@@ -96,27 +96,16 @@ def add_moment(m, d, w, r2, coef):
 
 @nb.njit(cache=True, inline="always")
 def separation(pos, i, j, period, d):
-    """d = r_j - r_i (minimum image, written into d); returns |d|^2."""
-    if d.shape[0] == 2:  # written out (the same operations in the same order)
-        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
-        d[0] = dx
-        d[1] = dy
+    """d = r_j - r_i (minimum image, written into d, 2 or 3 components); returns |d|^2."""
+    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+    d[0] = dx
+    d[1] = dy
+    if d.shape[0] == 2:
         return dx * dx + dy * dy
-    if d.shape[0] == 3:
-        dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-        dy = min_image(pos[j, 1] - pos[i, 1], period[1])
-        dz = min_image(pos[j, 2] - pos[i, 2], period[2])
-        d[0] = dx
-        d[1] = dy
-        d[2] = dz
-        return dx * dx + dy * dy + dz * dz
-    r2 = 0.0
-    for a in range(d.shape[0]):
-        dd = min_image(pos[j, a] - pos[i, a], period[a])
-        d[a] = dd
-        r2 += dd * dd
-    return r2
+    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
+    d[2] = dz
+    return dx * dx + dy * dy + dz * dz
 
 
 @nb.njit(cache=True)
@@ -196,12 +185,51 @@ def neighbor_count(pos, ptr, end, idx, re, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
 def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """Laplacian model, seed eq 18: <lap phi>_i = (2d / (lambda n0)) sum_j (phi_j - phi_i) w(r_ij).
 
     ``coef`` = 2d/(lambda n0); ``phi`` is (N, k) (k components); rows not in ``dst`` are 0.
+    The 2D velocity's (k = 2) and the other shapes' are separate compiled kernels (a case compiles
+    only its own).
     """
+    kernel = _laplacian_2d if pos.shape[1] == 2 and phi.shape[1] == 2 else _laplacian_nd
+    return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
+
+
+@nb.njit(cache=True, parallel=True)
+def _laplacian_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
+    """``laplacian`` of a 2D vector field in 2D, its sums held in scalars."""
+    n = pos.shape[0]
+    out = np.zeros((n, 2))
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
+            if not dst[i]:
+                continue
+            s0 = 0.0
+            s1 = 0.0
+            xi = pos[i, 0]
+            yi = pos[i, 1]
+            for q in range(ptr[i], end[i]):
+                j = idx[q]
+                if not src[j]:
+                    continue
+                dx = min_image(pos[j, 0] - xi, period[0])
+                dy = min_image(pos[j, 1] - yi, period[1])
+                w = weight_r2(dx * dx + dy * dy, re)
+                if w == 0.0:
+                    continue
+                s0 += (phi[j, 0] - phi[i, 0]) * w
+                s1 += (phi[j, 1] - phi[i, 1]) * w
+            out[i, 0] = s0 * coef
+            out[i, 1] = s1 * coef
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
+    """``laplacian`` in any dimension, of any number of components (the 3D velocity's sums in scalars)."""
     n, dim = pos.shape
     k = phi.shape[1]
     out = np.zeros((n, k))
@@ -210,25 +238,6 @@ def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
         lo, hi = chunk_range(c, n, nc)
         for i in range(lo, hi):
             if not dst[i]:
-                continue
-            if k == 2 and dim == 2:  # the 2D velocity's (the viscous term's) sums held in scalars
-                s0 = 0.0
-                s1 = 0.0
-                xi = pos[i, 0]
-                yi = pos[i, 1]
-                for q in range(ptr[i], end[i]):
-                    j = idx[q]
-                    if not src[j]:
-                        continue
-                    dx = min_image(pos[j, 0] - xi, period[0])
-                    dy = min_image(pos[j, 1] - yi, period[1])
-                    w = weight_r2(dx * dx + dy * dy, re)
-                    if w == 0.0:
-                        continue
-                    s0 += (phi[j, 0] - phi[i, 0]) * w
-                    s1 += (phi[j, 1] - phi[i, 1]) * w
-                out[i, 0] = s0 * coef
-                out[i, 1] = s1 * coef
                 continue
             if k == 3 and dim == 3:  # the 3D velocity's
                 s0 = 0.0
@@ -403,12 +412,14 @@ def collide(pos, vel, ptr, end, idx, dist, restitution, moving, solid, dt, perio
                     for a in range(dim):
                         newv[i, a] -= imp * e[a]
                     hits[i] += 1
-    for i in nb.prange(n):
+    total = 0
+    for i in range(n):  # serial: a light pass whose parallel form (and the sum's) cost 1 s of compile
+        total += hits[i]
         if moving[i]:
             for a in range(dim):
                 pos[i, a] += (newv[i, a] - vel[i, a]) * dt
                 vel[i, a] = newv[i, a]
-    return hits.sum()
+    return total
 
 
 @nb.njit(cache=True, parallel=True)
@@ -483,24 +494,15 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
                 j = idx[q]
                 if not src[j]:
                     continue
-                if dim == 2:  # written out (the same operations in the same order)
-                    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-                    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+                dx = min_image(pos[j, 0] - pos[i, 0], period[0])  # written out for 2D and 3D
+                dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+                if dim == 2:
                     r2 = dx * dx + dy * dy
                     dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy
-                elif dim == 3:
-                    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-                    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+                else:
                     dz = min_image(pos[j, 2] - pos[i, 2], period[2])
                     r2 = dx * dx + dy * dy + dz * dz
                     dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy + (u[j, 2] - u[i, 2]) * dz
-                else:
-                    r2 = 0.0
-                    dot = 0.0
-                    for a in range(dim):
-                        d = min_image(pos[j, a] - pos[i, a], period[a])
-                        r2 += d * d
-                        dot += (u[j, a] - u[i, a]) * d
                 w = weight_r2(r2, re)
                 if w > 0.0:
                     s += dot * w / r2
@@ -553,7 +555,6 @@ def gradient_block_storage(cap, dim):
     return np.empty(cap, np.int32), np.empty((cap, dim), np.float32)
 
 
-@nb.njit(cache=True, parallel=True)
 def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
     """The gradient of the velocity correction as a sparse matrix over the unknowns, in blocks: the
     renormalised model (``gradient_renormalised``: L_i times eq 19 with phi^_i = phi_i) on the rows
@@ -564,7 +565,34 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
     Writes the entries into the caller's ``col`` (int32, >= start[-1] long: unknowns < 2^31, 4 B an
     entry less at 1.3 M particles) and ``val`` (float32, (start[-1], dim): 8 B an entry less, the
     products sum in float64), made by numpy so that they lie in huge pages (a numba array of this
-    size is a fresh mmap of 4 KB pages each step: 75 k page faults at 1.3 M particles). Returns stop."""
+    size is a fresh mmap of 4 KB pages each step: 75 k page faults at 1.3 M particles). Returns stop.
+
+    The 2D and the other dimensions' rows are separate compiled kernels, so that a case compiles only
+    its own (the two in one kernel cost 11 s of cold compile)."""
+    if pos.shape[1] == 2:
+        return _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period,
+                                          col, val)
+    return _gradient_matrix_blocks_nd(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period,
+                                      col, val)
+
+
+@nb.njit(cache=True, parallel=True)
+def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
+    """``gradient_matrix_blocks`` in 2D, row by row (``_gradient_block_row_2d``)."""
+    nr = rows.shape[0]
+    stop = np.empty(nr, np.int64)
+    nc = chunk_count(nr)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, nr, nc)
+        for r in range(lo, hi):
+            stop[r] = _gradient_block_row_2d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
+                                             renorm[rows[r]], period, col, val)
+    return stop
+
+
+@nb.njit(cache=True, parallel=True)
+def _gradient_matrix_blocks_nd(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
+    """``gradient_matrix_blocks`` in any dimension (``_gradient_block_row``)."""
     nr = rows.shape[0]
     dim = pos.shape[1]
     stop = np.empty(nr, np.int64)
@@ -576,12 +604,8 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
         diag = np.empty(dim)
         lo, hi = chunk_range(c, nr, nc)
         for r in range(lo, hi):
-            if dim == 2:
-                stop[r] = _gradient_block_row_2d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
-                                                 renorm[rows[r]], period, col, val)
-            else:
-                _gradient_block_row(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src, renorm, period,
-                                    col, val, d, lmat, m, diag, stop, r)
+            _gradient_block_row(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src, renorm, period,
+                                col, val, d, lmat, m, diag, stop, r)
     return stop
 
 
@@ -732,7 +756,7 @@ def blocks_apply(col, val, start, stop, x):
     dim = val.shape[1]
     out = np.zeros((nr, dim))
     for r in nb.prange(nr):
-        if dim == 2:  # the sums in scalars (the same operations in the same order)
+        if dim == 2:  # the sums in scalars, 2D or 3D (a loop over the axes as the fallback cost compile time)
             g0 = 0.0
             g1 = 0.0
             for k in range(start[r], stop[r]):
@@ -741,11 +765,18 @@ def blocks_apply(col, val, start, stop, x):
                 g1 += val[k, 1] * xc
             out[r, 0] = g0
             out[r, 1] = g1
-            continue
-        for k in range(start[r], stop[r]):
-            xc = x[col[k]]
-            for a in range(dim):
-                out[r, a] += val[k, a] * xc
+        else:  # 3D
+            g0 = 0.0
+            g1 = 0.0
+            g2 = 0.0
+            for k in range(start[r], stop[r]):
+                xc = x[col[k]]
+                g0 += val[k, 0] * xc
+                g1 += val[k, 1] * xc
+                g2 += val[k, 2] * xc
+            out[r, 0] = g0
+            out[r, 1] = g1
+            out[r, 2] = g2
     return out
 
 
@@ -799,19 +830,31 @@ def _scatter_columns(col, val, start, stop, y, squares, buf):
                     v0 = val[k, 0]
                     v1 = val[k, 1]
                     s = 0.0
-                    if squares:  # the products in float64, as below (the conditional there is float64)
+                    if squares:  # the products in float64 (as val[k] * y[r] is)
                         s += v0 * np.float64(v0)
                         s += v1 * np.float64(v1)
                     else:
                         s += v0 * y0
                         s += v1 * y1
                     bt[col[k]] += s
-                continue
-            for k in range(start[r], stop[r]):
-                s = 0.0
-                for a in range(dim):
-                    s += val[k, a] * (val[k, a] if squares else y[r, a])
-                bt[col[k]] += s
+            else:  # 3D
+                y0 = 0.0 if squares else y[r, 0]
+                y1 = 0.0 if squares else y[r, 1]
+                y2 = 0.0 if squares else y[r, 2]
+                for k in range(start[r], stop[r]):
+                    v0 = val[k, 0]
+                    v1 = val[k, 1]
+                    v2 = val[k, 2]
+                    s = 0.0
+                    if squares:
+                        s += v0 * np.float64(v0)
+                        s += v1 * np.float64(v1)
+                        s += v2 * np.float64(v2)
+                    else:
+                        s += v0 * y0
+                        s += v1 * y1
+                        s += v2 * y2
+                    bt[col[k]] += s
     return _sum_chunks(buf)
 
 
@@ -985,7 +1028,7 @@ def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
 
 
 @nb.njit(cache=True, inline="always")
-def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out):
+def _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out):
     """Row i of ``gradient_renormalised`` in 2D, its sums and the moment matrix held in scalars
     (the same operations in the same order: bitwise the same values)."""
     xi = pos[i, 0]
@@ -1022,14 +1065,36 @@ def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, period, i,
         out[i, 1] = coef * g1
 
 
-@nb.njit(cache=True, parallel=True)
 def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """First-order corrected (renormalised) gradient model:
     <grad phi>_i = L_i (d/n0) sum_j (phi_j - phi_i) r_ij / |r_ij|^2 w(r_ij),
     L_i = [(d/n0) sum_j w(r_ij) r_ij (x) r_ij / |r_ij|^2]^-1 over the ``src`` neighbours within re
     (Randles & Libersky 1996; the MPS form of Khayyer & Gotoh 2011's corrective matrix, used in
     ISPH by Lind et al. 2012). Exact for linear fields on any arrangement. Where the moment matrix
-    is near singular (det < 1e-3 of its lattice value, e.g. an isolated particle) L_i = I (eq 19)."""
+    is near singular (det < 1e-3 of its lattice value, e.g. an isolated particle) L_i = I (eq 19).
+
+    2D and the other dimensions are separate compiled kernels (a case compiles only its own)."""
+    kernel = _gradient_renormalised_2d if pos.shape[1] == 2 else _gradient_renormalised_nd
+    return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
+
+
+@nb.njit(cache=True, parallel=True)
+def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
+    """``gradient_renormalised`` in 2D (``_gradient_renormalised_row_2d`` row by row)."""
+    n = pos.shape[0]
+    out = np.zeros((n, 2))
+    nc = chunk_count(n)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, n, nc)
+        for i in range(lo, hi):
+            if dst[i]:
+                _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out)
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _gradient_renormalised_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
+    """``gradient_renormalised`` in any dimension."""
     n, dim = pos.shape
     out = np.zeros((n, dim))
     nc = chunk_count(n)
@@ -1041,9 +1106,6 @@ def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
         lo, hi = chunk_range(c, n, nc)
         for i in range(lo, hi):
             if not dst[i]:
-                continue
-            if dim == 2:
-                _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out)
                 continue
             g[:] = 0.0
             m[:, :] = 0.0
@@ -1126,12 +1188,14 @@ def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, peri
                 for a in range(dim):
                     du[i, a] -= f * e[a]
                 hits[i] += 1
-    for i in nb.prange(n):
+    total = 0
+    for i in range(n):  # serial, as in collide
+        total += hits[i]
         if moving[i]:
             for a in range(dim):
                 vel[i, a] += du[i, a]
                 pos[i, a] += du[i, a] * dt
-    return hits.sum()
+    return total
 
 
 @nb.njit(cache=True, parallel=True)
@@ -1230,9 +1294,11 @@ def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, mo
                     du[i, a] -= f * e[a]
                 hits[i] += 1
                 wsum[i] += phi
-    for i in nb.prange(n):
+    total = 0
+    for i in range(n):  # serial, as in collide
+        total += hits[i]
         if moving[i]:
             for a in range(dim):
                 vel[i, a] += du[i, a]
                 pos[i, a] += du[i, a] * dt
-    return hits.sum(), wsum.sum()
+    return total, wsum.sum()

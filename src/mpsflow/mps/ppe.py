@@ -303,14 +303,14 @@ def pcg_jacobi(indptr, indices, data, diag_pos, b, x, rtol, maxiter):
     p = np.zeros(m)
     q = np.empty(m)
     part = np.zeros((CHUNKS, 2))
-    _matvec_dot_blocks(indptr, indices, data, x, q, part[:, 0])
+    pq_part = np.zeros(CHUNKS)  # contiguous (a column of part would compile a second product)
+    _matvec_dot_blocks(indptr, indices, data, x, q, pq_part)
     for i in range(m):
         r[i] = b[i] - q[i]
     rz, rr = _residual_dots(r, inv_d)
     res = np.sqrt(rr) / bnorm
     beta = 0.0
     it = 0
-    pq_part = np.zeros(CHUNKS)
     while res > rtol and it < maxiter:
         _cg_direction(p, r, inv_d, beta)
         _matvec_dot_blocks(indptr, indices, data, p, q, pq_part)
@@ -1089,7 +1089,8 @@ def _damped_normal_cg(col, val, start, stop, rhs, dinv, damp2, y, from_zero, ato
     m = rhs.shape[0]
     part = np.zeros((CHUNKS, 2))
     if from_zero:
-        r[:] = rhs
+        for j in range(m):  # a loop, not r[:] = rhs: an array assignment compiles numba's shape-mismatch message (3 s)
+            r[j] = rhs[j]
     else:
         blocks_normal_apply_into(col, val, start, stop, y, damp2, buf, q)
         for j in range(m):
