@@ -19,7 +19,7 @@ import numpy as np
 from ..errors import CaseError, SimulationError
 from ..simulation import ParticleSimulation
 from . import operators as op
-from .ppe import (BlockRows, anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_damped_least_squares,
+from .ppe import (AUTO_MULTIGRID_FROM, BlockRows, anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_damped_least_squares,
                   solve_spd)
 
 REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
@@ -201,13 +201,18 @@ class MPSSimulation(ParticleSimulation):
         bounded independently of N (below 1 + 2 / that fraction), so no preconditioner's
         iterations grow with N. Where the fraction is AUTO_JACOBI_DIAGONAL or more (and below
         AUTO_JACOBI_BELOW unknowns) "jacobi" (no set-up, three parallel passes an iteration) is
-        the faster, otherwise "mic". Elsewhere "auto" (ppe.solve_spd: multigrid from
-        AUTO_MULTIGRID_FROM unknowns on)."""
+        the faster, otherwise "mic". The first step's solve below multigrid's size (the state form's
+        incompressible start, alpha = 0, a solve made once) is "jacobi" too: MIC's compile (11 s on a
+        cold cache, its only use in such a case) and set-up cost more than its fewer iterations save
+        (START_JACOBI). Elsewhere "auto" (ppe.solve_spd: multigrid from AUTO_MULTIGRID_FROM unknowns
+        on)."""
         pc = self.case.solver.preconditioner
         lattice_diagonal = coef * self.n0_l
         if pc == "auto" and diag_add >= AUTO_MIC_DIAGONAL * lattice_diagonal:
             return "jacobi" if diag_add >= AUTO_JACOBI_DIAGONAL * lattice_diagonal and m < AUTO_JACOBI_BELOW \
                 else "mic"
+        if pc == "auto" and START_JACOBI and self.step_count == 0 and m < AUTO_MULTIGRID_FROM.get(self.dim, 8_000):
+            return "jacobi"
         return pc
 
     def compressibility(self, dt):
@@ -660,6 +665,12 @@ AUTO_MIC_DIAGONAL = 0.01
 # cost more than its fewer iterations save. Not measured beyond 33 k unknowns: MIC from 100 k on
 AUTO_JACOBI_DIAGONAL = 0.03
 AUTO_JACOBI_BELOW = 100_000
+# The first step's solve by Jacobi (preconditioner_for). Measured (fourteenth session, two threads,
+# the first step's system solved both ways, twice): dam_break_2d, 5.5 k unknowns, alpha = 0: Jacobi
+# 175 iterations 102 ms, MIC 40 iterations 90-123 ms; dam_break_3d, 33 k: Jacobi 74, 606-673 ms,
+# MIC 27, 516-532 ms. Both cases take Jacobi on every later step, so MIC compiled for this one solve
+# only (_eisenstat_setup, pcg_eisenstat, the domain split: 11 s of a cold start)
+START_JACOBI = True
 
 
 def op_weight_l0(re, l0):
