@@ -11,6 +11,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .jit import PARALLEL
+
 
 @nb.njit(cache=True, inline="always")
 def min_image(d, period):
@@ -33,7 +35,7 @@ def distance2(pos, i, j, period):
     return dx * dx + dy * dy + dz * dz
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _cell_index(pos, lo, inv_cell, ncell, periodic):
     n, dim = pos.shape
     cid = np.empty(n, np.int64)
@@ -106,7 +108,7 @@ def _pack_rows(rows, cnt, active, short):
     return ptr, idx, send
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _fill_packed(rows, ptr, idx, short, send):
     """idx[ptr[i]:ptr[i+1]] = row i of ``rows``; with ``short`` the short part first and ``send[i]``
     its end (see ``_pack_rows``; ``send`` is not touched without it)."""
@@ -283,7 +285,7 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
     return w
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach, r2short=-1.0):
     """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
     caller grows it and fills again). Particles are visited in cell order; ``order``/``start``

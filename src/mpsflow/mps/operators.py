@@ -11,6 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from ..jit import PARALLEL
 from ..neighbors import distance2, min_image
 
 
@@ -154,35 +155,36 @@ def lattice_constants(dim: int, re: float, spacing: float = 1.0) -> tuple[float,
     return n0, lam
 
 
-@nb.njit(cache=True, parallel=True)
-def number_density(pos, ptr, end, idx, re, period):
-    """Particle number density n_i = sum_{j != i} w(|r_ij|) (all particle kinds)."""
-    n, dim = pos.shape
+@nb.njit(cache=True, parallel=PARALLEL)
+def number_density_and_count(pos, ptr, end, idx, re, period):
+    """(n_i, c_i) in one pass: the particle number density n_i = sum_{j != i} w(|r_ij|) (all
+    particle kinds; Koshizuka & Oka 1996) and the number c_i of particles within re, itself
+    excluded (the "count" free-surface test needs both at the same positions)."""
+    n = pos.shape[0]
     out = np.zeros(n)
+    cnt = np.zeros(n, np.int64)
     for i in nb.prange(n):
         s = 0.0
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            r2 = distance2(pos, i, j, period)
-            s += weight_r2(r2, re)
-        out[i] = s
-    return out
-
-
-@nb.njit(cache=True, parallel=True)
-def neighbor_count(pos, ptr, end, idx, re, period):
-    """Number of particles (all kinds) within re of each particle, itself excluded."""
-    n, dim = pos.shape
-    out = np.zeros(n, np.int64)
-    for i in nb.prange(n):
         c = 0
         for q in range(ptr[i], end[i]):
             j = idx[q]
             r2 = distance2(pos, i, j, period)
+            s += weight_r2(r2, re)
             if 0.0 < r2 < re * re:
                 c += 1
-        out[i] = c
-    return out
+        out[i] = s
+        cnt[i] = c
+    return out, cnt
+
+
+def number_density(pos, ptr, end, idx, re, period):
+    """Particle number density n_i = sum_{j != i} w(|r_ij|) (all particle kinds)."""
+    return number_density_and_count(pos, ptr, end, idx, re, period)[0]
+
+
+def neighbor_count(pos, ptr, end, idx, re, period):
+    """Number of particles (all kinds) within re of each particle, itself excluded."""
+    return number_density_and_count(pos, ptr, end, idx, re, period)[1]
 
 
 def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
@@ -196,7 +198,7 @@ def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _laplacian_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``laplacian`` of a 2D vector field in 2D, its sums held in scalars."""
     n = pos.shape[0]
@@ -227,7 +229,7 @@ def _laplacian_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``laplacian`` in any dimension, of any number of components (the 3D velocity's sums in scalars)."""
     n, dim = pos.shape
@@ -272,7 +274,7 @@ def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
     """Laplacian model with the first-moment correction and the local second moment (an opt-in
     replacement of seed eq 18 for the viscous term, ``solver.viscous_laplacian = "corrected"``):
@@ -317,7 +319,7 @@ def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
     """Gradient model, seed eq 19: <grad phi>_i = (d/n0) sum_j (phi_j - phi^_i) r_ij / |r_ij|^2 w(r_ij).
 
@@ -380,7 +382,7 @@ def close_separation(pos, i, j, period, dist, e):
     return np.sqrt(r2)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def collide(pos, vel, ptr, end, idx, dist, restitution, moving, solid, dt, period):
     """Collision model: particles of ``moving`` closer than ``dist`` and approaching exchange
     momentum with restitution e: equal masses between moving particles, infinite mass for
@@ -422,7 +424,7 @@ def collide(pos, vel, ptr, end, idx, dist, restitution, moving, solid, dt, perio
     return total
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def weighted_average(points, pos, values, re, src, period):
     """MPS-weighted mean of ``values`` over ``src`` particles within re of each point
     (sum w v / sum w; 0 where no particle is near). Used by pressure probes."""
@@ -447,7 +449,7 @@ def weighted_average(points, pos, values, re, src, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def neighbor_offset(pos, ptr, end, idx, re, src, dst, period):
     """|sum_j (r_j - r_i)| over ``src`` neighbours within re: ~0 inside a full
     neighbourhood, large (several l0) where one side is missing (a free surface).
@@ -477,7 +479,7 @@ def neighbor_offset(pos, ptr, end, idx, re, src, dst, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
     """Divergence model (the inner product form of eq 19):
     <div u>_i = (d/n0) sum_j (u_j - u_i) . r_ij / |r_ij|^2 w(r_ij); ``coef`` = d/n0."""
@@ -510,7 +512,7 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def divergence_renormalised(pos, u, ptr, end, idx, re, coef, src, dst, period):
     """Renormalised divergence model, the trace of the renormalised velocity gradient:
     <div u>_i = tr(L_i T_i), T_i = (d/n0) sum_j r_ij (x) (u_j - u_i) w(r_ij) / |r_ij|^2, with the
@@ -576,7 +578,7 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
                                       col, val)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
     """``gradient_matrix_blocks`` in 2D, row by row (``_gradient_block_row_2d``)."""
     nr = rows.shape[0]
@@ -590,7 +592,7 @@ def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknow
     return stop
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _gradient_matrix_blocks_nd(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
     """``gradient_matrix_blocks`` in any dimension (``_gradient_block_row``)."""
     nr = rows.shape[0]
@@ -749,7 +751,7 @@ def compact_block_rows(col, val, start, stop):
     start[nr] = k
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def blocks_apply(col, val, start, stop, x):
     """(G x)[r, :] = sum_k val[k, :] x[col[k]]: the block matrix of ``gradient_matrix_blocks``."""
     nr = stop.shape[0]
@@ -790,7 +792,7 @@ def _chunk_rows(nr, c):
     return (nr * c) // SCATTER_CHUNKS, (nr * (c + 1)) // SCATTER_CHUNKS
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _sum_chunks(buf):
     m = buf.shape[1]
     out = np.empty(m)
@@ -811,7 +813,7 @@ def scatter_buffer(m):
     return np.empty((SCATTER_CHUNKS, m))
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _scatter_columns(col, val, start, stop, y, squares, buf):
     """sum over the entries k of each column c (row r) of val[k, :] . y[r, :], or of |val[k, :]|^2
     with ``squares``: a scatter of each row chunk into a row of ``buf`` of its own
@@ -893,7 +895,7 @@ def _normal_rows(col, val, start, stop, x, lo, hi, bt):
                 bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1 + val[k, 2] * g2
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out):
     """out = G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
     (G x)_r is formed and scattered back through the same entries at once, each of the
@@ -938,7 +940,7 @@ def blocks_column_norms2(col, val, start, stop, buf):
     return _scatter_columns(col, val, start, stop, np.zeros((1, val.shape[1])), True, buf)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def number_density_with_gradient(pos, ptr, end, idx, re, src, dst, period):
     """(n_i, grad_i n) on the ``dst`` particles, both over the ``src`` neighbours within re, in one
     pass: n_i = sum_j w(|r_ij|) (as :func:`number_density` with src = every particle, the same
@@ -972,7 +974,7 @@ def number_density_with_gradient(pos, ptr, end, idx, re, src, dst, period):
     return nd, out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
     """det F_i of the deformation gradient F = dU*/dU[n] (seed eq 28's d U*/d alpha taken over one
     step, since Rho[n] = rho0 by eq 22), from the MPS-weighted least-squares fit over the ``src``
@@ -1078,7 +1080,7 @@ def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``gradient_renormalised`` in 2D (``_gradient_renormalised_row_2d`` row by row)."""
     n = pos.shape[0]
@@ -1092,7 +1094,7 @@ def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, perio
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _gradient_renormalised_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``gradient_renormalised`` in any dimension."""
     n, dim = pos.shape
@@ -1133,7 +1135,7 @@ def _gradient_renormalised_nd(pos, phi, ptr, end, idx, re, coef, src, dst, perio
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def near_mask(pos, ptr, end, idx, re, marked, dst, period):
     """``dst`` particles that are ``marked`` or have a ``marked`` neighbour within re (e.g. the
     free-surface layer: the surface particles and the particles next to them)."""
@@ -1159,7 +1161,7 @@ def near_mask(pos, ptr, end, idx, re, marked, dst, period):
     return out
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0):
     """Dynamic stabilisation (DS, Tsuruta, Khayyer & Gotoh 2013, Comput. Fluids 82), pair-wise
     form: for each pair closer than ``dist`` the velocity change that restores the pair distance
@@ -1198,7 +1200,7 @@ def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, peri
     return total
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0,
                                  power=1.0, approach=False, closing=False):
     """Strain-aware (non-affine) dynamic stabilisation: ``dynamic_stabilization``'s pair kick,

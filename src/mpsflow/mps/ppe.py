@@ -18,12 +18,13 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
+from ..jit import PARALLEL
 from ..neighbors import distance2, min_image
 from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _row_counts(pos, ptr, end, idx, re, unknown, period):
     """Entries of each unknown's row (its neighbours within re that are unknowns, and the
     diagonal) and how many of them lie left of the diagonal (smaller unknown number)."""
@@ -50,7 +51,7 @@ def _row_counts(pos, ptr, end, idx, re, unknown, period):
     return cnt, low
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, row_start, low, indices, data, diag_pos,
           anchored):
     """Rows of eq 41's matrix, each as [entries left of the diagonal, diagonal, entries right of
@@ -93,7 +94,7 @@ def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, ro
         anchored[u] = anch
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def neumann_wall_source(pos, ptr, end, idx, re, unknown, dirichlet, rows, period, coef, rho0_g):
     """Right side of a wall row that makes it the discrete Neumann condition dP/dn = rho0 g.n:
     coef sum_j w_ij rho0 g.(r_i - r_j) over the same neighbours as the row of eq 41's matrix
@@ -214,7 +215,7 @@ def _dot(a, b):
     return s
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _matvec_dot_blocks(indptr, indices, data, p, q, part):
     """q = A p (CSR) and part[c] = the sum of p_i q_i over the c-th of CHUNKS fixed row blocks."""
     m = q.shape[0]
@@ -230,7 +231,7 @@ def _matvec_dot_blocks(indptr, indices, data, p, q, part):
         part[c] = acc
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _cg_update(y, r, p, q, dinv, a, part):
     """One update of Jacobi-preconditioned CG (eq 41's ``pcg_jacobi``, the real pressure's
     ``_damped_normal_cg``): y += a p, r -= a q, and over each of CHUNKS fixed blocks
@@ -270,7 +271,7 @@ def _residual_dots(r, dinv):
     return rz, rr
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _cg_direction(p, r, dinv, beta):
     """p = z + beta p with z = dinv r (Jacobi's preconditioned residual)."""
     m = p.shape[0]
@@ -386,7 +387,7 @@ def _modified_diagonal(i, d, e, lptr, lidx, lval, cs, omega, tau, sigma):
     return ei
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _split_fill(indptr, indices, data, diag_pos, perm, iperm, lptr, lidx, lval, uptr, uidx, uval, d, cs):
     """The strict lower and upper rows of P A P^T, the diagonal d and L's column sums cs."""
     m = perm.shape[0]
@@ -413,7 +414,7 @@ def _split_fill(indptr, indices, data, diag_pos, perm, iperm, lptr, lidx, lval, 
             d[i] = data[diag_pos[o]]
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _diagonal_domains(bounds, d, e, lptr, lidx, lval, cs, omega, tau, sigma):
     """E over the two domains [bounds[0], bounds[1]) and [bounds[1], bounds[2]), side by side."""
     for blk in nb.prange(2):
@@ -421,7 +422,7 @@ def _diagonal_domains(bounds, d, e, lptr, lidx, lval, cs, omega, tau, sigma):
             e[i] = _modified_diagonal(i, d, e, lptr, lidx, lval, cs, omega, tau, sigma)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _scale_parts(lptr, lidx, lval, uptr, uidx, uval, sinv):
     """Both parts scaled by S^-1 = E^-1/2 on either side."""
     m = sinv.shape[0]
@@ -520,7 +521,7 @@ def _forward_row(i, u, t, q, p, lptr, lidx, lval):
     return p[i] * qi
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _backward_domains(bounds, r, p, beta, t, u, c, uptr, uidx, uval):
     """The backward sweep over the two domains, side by side (each in reverse order)."""
     for blk in nb.prange(2):
@@ -528,7 +529,7 @@ def _backward_domains(bounds, r, p, beta, t, u, c, uptr, uidx, uval):
             _backward_row(i, r, p, beta, t, u, c, uptr, uidx, uval)
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=PARALLEL)
 def _forward_domains(bounds, u, t, q, p, lptr, lidx, lval, part):
     """The forward sweep over the two domains, side by side; part[k] = domain k's sum of p q."""
     for blk in nb.prange(2):

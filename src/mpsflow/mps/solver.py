@@ -46,6 +46,7 @@ class MPSSimulation(ParticleSimulation):
         g = np.arange(-m, m + 1, dtype=float)
         r = np.sqrt((np.stack(np.meshgrid(*([g] * d), indexing="ij"), -1).reshape(-1, d) ** 2).sum(1))
         self.count0 = int(((r > 0) & (r < s.re_number_density)).sum())
+        self._count_at = None
         self.number_density = op.number_density(self.pos, *self.nlist.short, self.re_n, self.period)
         self.free_surface = np.zeros(self.n, bool)
         self.pressure_temporal = np.zeros(self.n)
@@ -264,6 +265,22 @@ class MPSSimulation(ParticleSimulation):
         pe[surface | (p <= 0.0)] = 0.0
         self.pressure_elastic = pe
 
+    def number_density_at(self, pos, ptr, end, idx):
+        """The number density n at ``pos`` (all kinds, within re_n), with the neighbour count at
+        the same positions kept for ``detect_surface`` (one pass for both: the step and the real
+        pressure each test the surface where they took n)."""
+        n, cnt = op.number_density_and_count(pos, ptr, end, idx, self.re_n, self.period)
+        self._count_at = (pos, n, cnt)
+        return n
+
+    def _neighbor_count(self, pos, n_star):
+        """The neighbour count within re_n at ``pos``: the one ``number_density_at`` made with
+        ``n_star`` there, or a fresh pass."""
+        kept = self._count_at
+        if kept is not None and kept[0] is pos and kept[1] is n_star:
+            return kept[2]
+        return op.neighbor_count(pos, *self._near(), self.re_n, self.period)
+
     def detect_surface(self, pos, n_star):
         """Free-surface particles (Dirichlet P = 0, the boundary condition of eq 41): n* < beta n0
         (Koshizuka & Oka), and with ``surface_detection = "distribution"`` only where the
@@ -275,7 +292,7 @@ class MPSSimulation(ParticleSimulation):
         s = self.case.solver
         surface = (n_star < self.beta * self.n0) & self._carries_pressure
         if s.surface_detection in ("count", "count_wall"):
-            cnt = op.neighbor_count(pos, *self._near(), self.re_n, self.period)
+            cnt = self._neighbor_count(pos, n_star)
             few = cnt < s.count_threshold * self.count0
             surface &= few if s.surface_detection == "count" else (few | self.fluid)
         if s.surface_detection == "distribution":
@@ -288,6 +305,7 @@ class MPSSimulation(ParticleSimulation):
             if s.surface_onset == "adjacent_or_zero":  # or a particle at zero pressure (a void may open there)
                 seed = seed | (self._carries_pressure & (self.pressure <= 0.0))
             surface &= op.near_mask(pos, *self._near(), self.re_n, seed, self._everyone, self.period)
+        self._count_at = None  # used once: no state carried between steps (checkpoints)
         return surface
 
     def number_unknowns(self, surface):
@@ -345,7 +363,7 @@ class MPSSimulation(ParticleSimulation):
         """
         ptr, end, idx = self._near(pos)
         t = _time.perf_counter()
-        n_new = op.number_density(pos, ptr, end, idx, self.re_n, self.period)
+        n_new = self.number_density_at(pos, ptr, end, idx)
         self.timers["operators"] += _time.perf_counter() - t
         if self.case.solver.real_pressure_form == "least_squares":
             return self.real_pressure_least_squares(pos, dv, dt, n_new, x0, guess=guess)
@@ -580,7 +598,7 @@ class MPSSimulation(ParticleSimulation):
             self.stabilize(pos, vel, dt, ptr, end, idx)
             self.walls.apply(pos, vel, self.fluid)
             ptr, end, idx = self._near(pos)
-        n_star = op.number_density(pos, ptr, end, idx, self.re_n, self.period)
+        n_star = self.number_density_at(pos, ptr, end, idx)
         self.timers["operators"] += _time.perf_counter() - t
         if s.compressibility_form == "state" and s.compressibility_start == "rest" and self.step_count == 0:
             p, surface = self.rest_pressure(pos, vel, dt, n_star)

@@ -1,0 +1,14 @@
+"""Numba settings shared by the compiled kernels.
+
+``PARALLEL`` is the ``parallel=`` option of the particle kernels: only their explicit
+``nb.prange`` loops run in parallel. Numba's other parallel transforms (whole-array numpy
+expressions, reductions such as ``a.sum()``, slice assignments, fusion) are off: the kernels'
+array expressions are an output's ``np.zeros`` or a small per-block scratch array, which
+gain nothing from a thread team, and each transform costs compile time. Measured (fourteenth
+session, one kernel at a time on a cold cache, dam_break_2d's arguments): ``collide``
+3.7 -> 2.5-3.3 s, ``gradient`` 3.8 -> 3.1 s; run time at 5 k particles the same (0.50 against
+0.52 ms, 0.74 against 0.76 ms for the divergence).
+"""
+
+PARALLEL = {"prange": True, "fusion": False, "comprehension": False, "setitem": False, "reduction": False,
+            "numpy": False, "stencil": False, "inplace_binop": False}
