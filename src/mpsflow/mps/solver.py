@@ -19,8 +19,8 @@ import numpy as np
 from ..errors import CaseError, SimulationError
 from ..simulation import ParticleSimulation
 from . import operators as op
-from .ppe import (AUTO_MULTIGRID_FROM, BlockRows, anchor_floating_clusters, assemble_ppe, neumann_wall_source, solve_damped_least_squares,
-                  solve_spd)
+from .ppe import (AUTO_MULTIGRID_FROM, BlockRows, anchor_floating_clusters, assemble_ppe, neumann_wall_source,
+                  solve_damped_least_squares, solve_spd)
 
 REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
 
