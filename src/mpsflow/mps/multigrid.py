@@ -24,7 +24,9 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from ..jit import PARALLEL
 from ..neighbors import _bin
+from .operators import CHUNKS
 
 CELL = 2.0  # level-1 cell width in l0
 COARSE_SIZE = 200
@@ -322,7 +324,7 @@ class Hierarchy:
         b[:m] = r
         _cycle(self.ro, self.ptr, self.mid, self.idx0, self.val0, self.idx, self.val, self.dinv, self.agg, self.chol,
                OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
-               GAMMA if gamma is None else gamma, b, x, t)
+               GAMMA if gamma is None else gamma, b, x, t, np.empty(m))
         return x[:m].copy()
 
     def prolongation(self, l):
@@ -416,8 +418,21 @@ def _coarse_solve(chol, r0, n, b, x, t):
         x[r0 + i] = s / chol[i, i]
 
 
+@nb.njit(cache=True, parallel=PARALLEL)
+def _upper_residual_rows(ptr, mid, idx, val, x, n, u):
+    """u_i = -sum_{j > i} a_ij x_j over the finest level's n rows (their parts right of the
+    diagonal), in parallel, each row's sum in order (as the serial loop: the same bits)."""
+    for c in nb.prange(CHUNKS):
+        lo, hi = (n * c) // CHUNKS, (n * (c + 1)) // CHUNKS
+        for i in range(lo, hi):
+            s = 0.0
+            for k in range(mid[i] + 1, ptr[i + 1]):
+                s -= val[k] * x[idx[k]]
+            u[i] = s
+
+
 @nb.njit(cache=True)
-def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, b, x, t):
+def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, b, x, t, u):
     """x_0 = M^-1 b_0, one cycle. On each level l (from x_l = 0): a forward Gauss-Seidel sweep,
     coarse corrections x_l += omega P x_{l+1} (``omega0`` on the finest level; one correction
     there and above the coarsest,
@@ -426,7 +441,8 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
 
     Rows are split at the diagonal (``mid``): the first sweep from zero needs only the lower
     part, and the residual after it only the upper part, -U x_l. The recursion runs as a loop
-    over levels (numba's cache does not reload recursive functions reliably: it crashed)."""
+    over levels (numba's cache does not reload recursive functions reliably: it crashed). ``u``:
+    workspace of the finest level's size (the finest restriction's rows, formed in parallel)."""
     L = ro.shape[0] - 1
     if L == 1:
         _coarse_solve(chol, 0, ro[1], b, x, t)
@@ -459,12 +475,17 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
                 x[g] = s * dinv[g]
             for I in range(nc):  # restriction of the residual -U x
                 b[c0 + I] = 0.0
-            for i in range(n):
-                g = r0 + i
-                s = 0.0
-                for k in range(mid[g] + 1, ptr[g + l + 1]):
-                    s -= val[k] * x[r0 + idx[k]]
-                b[c0 + agg[g]] += s
+            if l == 0:  # the finest level's rows in parallel into u, then scattered in row order
+                _upper_residual_rows(ptr, mid, idx0, val0, x, n, u)
+                for i in range(n):
+                    b[c0 + agg[i]] += u[i]
+            else:
+                for i in range(n):
+                    g = r0 + i
+                    s = 0.0
+                    for k in range(mid[g] + 1, ptr[g + l + 1]):
+                        s -= val[k] * x[r0 + idx[k]]
+                    b[c0 + agg[g]] += s
             count[l] = 0
             l += 1
             continue
@@ -499,6 +520,33 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
         l -= 1
 
 
+@nb.njit(cache=True, parallel=PARALLEL)
+def _residual_rows(indptr, indices, data, b, x, r):
+    """r = b - A x (CSR), row by row in parallel, each row's sum in the serial loop's order
+    (r_i = b_i - a_i0 x_0 - a_i1 x_1 ...): the same bits on any thread count."""
+    m = r.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for i in range(lo, hi):
+            s = b[i]
+            for k in range(indptr[i], indptr[i + 1]):
+                s -= data[k] * x[indices[k]]
+            r[i] = s
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _product_rows(indptr, indices, data, p, q):
+    """q = A p (CSR), row by row in parallel (each row's sum in order, as ``_residual_rows``)."""
+    m = q.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for i in range(lo, hi):
+            s = 0.0
+            for k in range(indptr[i], indptr[i + 1]):
+                s += data[k] * p[indices[k]]
+            q[i] = s
+
+
 @nb.njit(cache=True)
 def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, b,
            x, rtol, maxiter):
@@ -522,32 +570,26 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
     wt = np.empty(ro[ro.shape[0] - 1] - ro[ro.shape[0] - 2])  # the coarsest level's only
     r = wb[:m]  # the finest level's right side is CG's residual
     p = np.empty(m)
-    q = np.empty(m)
+    q = np.empty(m)  # also the cycle's workspace (free while it runs)
     it = 0
     while True:
+        _residual_rows(indptr, indices, data, b, x, r)
         rr = 0.0
         for i in range(m):
-            s = b[i]
-            for k in range(indptr[i], indptr[i + 1]):
-                s -= data[k] * x[indices[k]]
-            r[i] = s
-            rr += s * s
+            rr += r[i] * r[i]
         res = np.sqrt(rr) / bnorm
         if res <= rtol or it >= maxiter:
             return it, res
-        _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt)
+        _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt, q)
         rz = 0.0
         for i in range(m):
             p[i] = wx[i]
             rz += r[i] * wx[i]
         while it < maxiter:
+            _product_rows(indptr, indices, data, p, q)
             pq = 0.0
             for i in range(m):
-                s = 0.0
-                for k in range(indptr[i], indptr[i + 1]):
-                    s += data[k] * p[indices[k]]
-                q[i] = s
-                pq += p[i] * s
+                pq += p[i] * q[i]
             alpha = rz / pq
             rr = 0.0
             for i in range(m):
@@ -558,7 +600,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
             it += 1
             if np.sqrt(rr) <= rtol * bnorm:
                 break
-            _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt)
+            _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt, q)
             rz_new = 0.0
             for i in range(m):
                 rz_new += r[i] * wx[i]
