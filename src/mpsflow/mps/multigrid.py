@@ -16,8 +16,10 @@ backward after, the coarse correction scaled by 1.9 on the finest level and 1.4 
 over-correction that plain aggregation needs): a V-cycle on the finest level and a W-cycle
 (``gamma`` = 2 coarse corrections) below it, which keeps the iteration count flat in N (11-14
 from 5 k to 1.3 M unknowns) for 10-25% more than the V-cycle's cost. It is symmetric and
-positive definite, so CG stays valid. Everything is serial (on the
-shared 2-core machine the ``prange`` kernels lost against serial ones, docs/performance.md).
+positive definite, so CG stays valid. The set-up and the Gauss-Seidel sweeps are serial (on the
+shared 2-core machine the ``prange`` kernels lost against serial ones, docs/performance.md); CG's
+products with A and the finest level's restriction, whose rows are independent, run on all
+threads, each row summed in the serial order (the same answer on any thread count).
 """
 from __future__ import annotations
 
@@ -554,8 +556,10 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
     matrix A (CSR, any row order), from the initial guess ``x`` (updated in place).
 
     Stops when the recursive residual reaches rtol ||b||, then checks the true residual
-    ||b - A x|| (and goes on from x should rounding have left it above). Serial, fixed
-    summation order. Returns (iterations, true relative residual)."""
+    ||b - A x|| (and goes on from x should rounding have left it above). The products with A
+    run on all threads (``_residual_rows``, ``_product_rows``), row by row in the serial order;
+    the sweeps and the dot products are serial, in a fixed order: the same answer on any thread
+    count. Returns (iterations, true relative residual)."""
     m = b.shape[0]
     bb = 0.0
     for i in range(m):
