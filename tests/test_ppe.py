@@ -333,7 +333,8 @@ def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
 
 def test_block_summed_solves_give_the_same_bits_on_one_and_two_threads(systems):
     """Jacobi-CG (eq 41) and the real pressure's damped least squares sum their dot products over
-    fixed blocks in block order: one and two numba threads give the same bits."""
+    fixed blocks in block order, and multigrid's PCG forms its products row by row in the serial
+    order: one and two numba threads give the same bits."""
     import numba
 
     from mpsflow.mps.operators import gradient_block_storage
@@ -354,9 +355,12 @@ def test_block_summed_solves_give_the_same_bits_on_one_and_two_threads(systems):
     for threads in (1, 2):
         numba.set_num_threads(threads)
         out.append((ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "jacobi"),
-                    solve_damped_least_squares(G, tgt, ref, 0.1, 1e-8, 5000)))
+                    solve_damped_least_squares(G, tgt, ref, 0.1, 1e-8, 5000),
+                    ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "multigrid")))
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    (j1, l1), (j2, l2) = out
+    (j1, l1, g1), (j2, l2, g2) = out
     assert np.linalg.norm(j1[0] - xd) / np.linalg.norm(xd) < 1e-6
+    assert np.linalg.norm(g1[0] - xd) / np.linalg.norm(xd) < 1e-6
     assert np.array_equal(j1[0], j2[0]) and j1[1:] == j2[1:]
     assert np.array_equal(l1[0], l2[0]) and l1[1:] == l2[1:]
+    assert np.array_equal(g1[0], g2[0]) and g1[1:] == g2[1:]
