@@ -311,11 +311,15 @@ def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
     """preconditioner "auto": Jacobi (MIC from AUTO_JACOBI_BELOW unknowns) when eq 41's
     compressibility term is a sizable part of the diagonal (the default's state form: the
     condition number is bounded independently of N), else ppe.solve_spd's size rule (the nearly
-    incompressible matrix)."""
+    incompressible matrix); the first step's solve Jacobi below multigrid's size."""
+    from mpsflow.mps.ppe import AUTO_MULTIGRID_FROM
     from mpsflow.mps.solver import AUTO_JACOBI_BELOW, AUTO_JACOBI_DIAGONAL, AUTO_MIC_DIAGONAL
 
     for extra, want in (([], "jacobi"), (HARD, "auto")):
         sim = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01"] + extra))
+        # the first step's solve (alpha = 0 in the state form): Jacobi below multigrid's size
+        assert sim.preconditioner_for(0.0, 1.0, 5_000) == "jacobi"
+        assert sim.preconditioner_for(0.0, 1.0, AUTO_MULTIGRID_FROM[2]) == "auto"
         sim.step(sim.stable_dt())
         dt = sim.stable_dt()
         diag_add, coef = sim.compressibility(dt) * sim.rho0, dt * dt * sim.lap_coef
