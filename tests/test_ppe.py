@@ -116,6 +116,39 @@ def _lattice(nx, ny, l0, x0=0.0):
     return g * l0 + [x0, 0.0]
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_reach_from_anchors_is_the_union_of_the_anchored_components(seed):
+    """The rows reached from the anchored ones are exactly the connected components that hold an
+    anchor (scipy's connected_components as the reference), for chains that the sweeps cross in
+    either direction, isolated rows, several components and no anchor at all."""
+    from scipy.sparse.csgraph import connected_components
+
+    rng = np.random.default_rng(seed)
+    m = 400
+    # components: a few random chains and clusters, numbered in a shuffled order
+    perm = rng.permutation(m)
+    cut = np.sort(rng.choice(np.arange(1, m), 12, replace=False))
+    rows, cols = [], []
+    for part in np.split(perm, cut):
+        for a, b in zip(part[:-1], part[1:]):  # a path through the part
+            rows += [a, b]
+            cols += [b, a]
+        for _ in range(len(part) // 3):  # and a few chords
+            a, b = rng.choice(part, 2)
+            rows += [a, b]
+            cols += [b, a]
+    rows += list(range(m))  # the diagonal
+    cols += list(range(m))
+    A = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m))
+    A.sum_duplicates()
+    _, label = connected_components(A, directed=False)
+    for frac in (0.0, 0.003, 0.05, 0.5):
+        anchored = rng.random(m) < frac
+        want = np.isin(label, label[anchored])
+        got = ppe._reach_from_anchors(A.indptr, A.indices.astype(np.int32), anchored)
+        assert (got == want).all(), frac
+
+
 def test_floating_cluster_is_anchored_and_solvable():
     """A second block of particles with no free-surface particle: singular until anchored."""
     l0, re = 0.01, 3.1 * 0.01
