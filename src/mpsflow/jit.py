@@ -8,7 +8,21 @@ gain nothing from a thread team, and each transform costs compile time. Measured
 session, one kernel at a time on a cold cache, dam_break_2d's arguments): ``collide``
 3.7 -> 2.5-3.3 s, ``gradient`` 3.8 -> 3.1 s; run time at 5 k particles the same (0.50 against
 0.52 ms, 0.74 against 0.76 ms for the divergence).
+
+``unsigned`` gives an index array to the kernels as unsigned integers: numba tests every signed
+index for a negative value (Python's wraparound, ``a[-1]``) and adds the length where it is, on
+every access; an unsigned index needs no test. Measured (fifteenth session, eq 41's matrix at
+5.5 k unknowns, 153 k entries, one thread): q = A p took 228 us with int64 row pointers and
+int32 columns, 162 us with uint32 columns, 95 us with both unsigned (scipy's C++ loop 130 us);
+the same bits.
 """
+
+import numpy as np
 
 PARALLEL = {"prange": True, "fusion": False, "comprehension": False, "setitem": False, "reduction": False,
             "numpy": False, "stencil": False, "inplace_binop": False}
+
+
+def unsigned(a: np.ndarray) -> np.ndarray:
+    """The same non-negative index array viewed as unsigned integers of its width (no copy)."""
+    return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..jit import PARALLEL
+from ..jit import PARALLEL, unsigned
 from ..neighbors import distance2, min_image
 from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
@@ -993,7 +993,7 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
         dim = 2 if pos is None else int(np.shape(pos)[1])
         preconditioner = "multigrid" if A.shape[0] >= AUTO_MULTIGRID_FROM.get(dim, 8_000) else "mic"
     if preconditioner == "jacobi":
-        it, res = pcg_jacobi(A.indptr, A.indices, A.data, diag_pos, b, x, rtol, maxiter)
+        it, res = pcg_jacobi(unsigned(A.indptr), unsigned(A.indices), A.data, diag_pos, b, x, rtol, maxiter)
         return x, int(it), float(res)
     if preconditioner in ("ssor", "dic", "mic"):
         m = A.shape[0]
@@ -1063,7 +1063,8 @@ class BlockRows:
     dam_break_2d, against 7e-4 for the CG tolerance 1e-6 -> 1e-7."""
 
     def __init__(self, col, val, start, stop, m):
-        self.col, self.val, self.start, self.stop, self.m = col, val, start, stop, m
+        # unsigned views of the indices: the compiled products skip numba's negative-index test
+        self.col, self.val, self.start, self.stop, self.m = unsigned(col), val, unsigned(start), unsigned(stop), m
         self._buf = None  # the transposed products' workspace, made on first use, kept with G
         self._norms2 = None
 
@@ -1091,8 +1092,9 @@ class BlockRows:
     def tocsr(self):
         """The same matrix as scipy CSR, (dim * rows) x m (for tests and inspection)."""
         nr, dim = self.stop.shape[0], self.val.shape[1]
-        lens = self.stop - self.start[:-1]
-        keep = np.concatenate([np.arange(a, b) for a, b in zip(self.start[:-1], self.stop)]) if nr else \
+        start, stop = self.start.astype(np.int64), self.stop.astype(np.int64)
+        lens = stop - start[:-1]
+        keep = np.concatenate([np.arange(a, b) for a, b in zip(start[:-1], stop)]) if nr else \
             np.zeros(0, np.int64)
         r = np.repeat(np.arange(nr), lens)
         rows = (dim * r[:, None] + np.arange(dim)).ravel()
