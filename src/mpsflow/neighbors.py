@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .jit import PARALLEL
+from .jit import PARALLEL, unsigned
 
 
 @nb.njit(cache=True, inline="always")
@@ -223,13 +223,15 @@ class NeighborList:
 
     @property
     def full(self):
-        """(ptr, end, idx): every neighbour within cutoff + skin."""
-        return self.ptr, self.ptr[1:], self.idx
+        """(ptr, end, idx): every neighbour within cutoff + skin, as unsigned views (uint64, uint32):
+        the kernels then skip numba's negative-index test on every neighbour access."""
+        return unsigned(self.ptr), unsigned(self.ptr[1:]), unsigned(self.idx)
 
     @property
     def short(self):
-        """(ptr, send, idx): the neighbours within short_cutoff + skin (``full`` without one)."""
-        return self.ptr, self.send, self.idx
+        """(ptr, send, idx): the neighbours within short_cutoff + skin (``full`` without one), unsigned
+        as ``full``."""
+        return unsigned(self.ptr), unsigned(self.send), unsigned(self.idx)
 
     def update(self, pos: np.ndarray) -> bool:
         """Rebuild if some particle moved more than skin/2 since the last build; True if rebuilt."""

@@ -451,7 +451,7 @@ class MPSSimulation(ParticleSimulation):
         ptr, end, idx = self._near()
         rows = np.flatnonzero(self.fluid)
         start = np.zeros(len(rows) + 1, np.int64)
-        np.cumsum(end[rows] - ptr[rows] + 1, out=start[1:])
+        np.cumsum((end[rows] - ptr[rows]).astype(np.int64) + 1, out=start[1:])
         if self.case.solver.gradient == "renormalised_interior":
             renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period)
         else:
