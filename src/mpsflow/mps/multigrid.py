@@ -26,7 +26,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import PARALLEL
+from ..jit import PARALLEL, unsigned
 from ..neighbors import _bin
 from .operators import CHUNKS
 
@@ -271,7 +271,7 @@ class Hierarchy:
             if nc >= m:  # no coarsening possible (e.g. one unknown per cell): stop here
                 break
             aggs.append(agg)
-            ptr, idx, val = _galerkin(ptr, idx, val, agg, nc)
+            ptr, idx, val = _galerkin(unsigned(ptr), unsigned(idx), val, unsigned(agg), nc)
         self.levels = len(ptrs)
         self.sizes = [p.shape[0] - 1 for p in ptrs]
         self.nnz = [int(p[-1]) for p in ptrs]
@@ -314,8 +314,9 @@ class Hierarchy:
 
     def pcg(self, A, b, x, rtol, maxiter, omega0=None, omega=None, gamma=None):
         """CG on A x = b preconditioned by this hierarchy, x updated in place; (iterations, residual)."""
-        return pcg_mg(A.indptr, A.indices, A.data, self.ro, self.ptr, self.mid, self.idx0, self.val0, self.idx,
-                      self.val, self.dinv, self.agg, self.chol, OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
+        return pcg_mg(unsigned(A.indptr), unsigned(A.indices), A.data, self.ro, unsigned(self.ptr), unsigned(self.mid),
+                      unsigned(self.idx0), self.val0, unsigned(self.idx), self.val, self.dinv, unsigned(self.agg), self.chol,
+                      OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
                       GAMMA if gamma is None else gamma, b, x, rtol, maxiter)
 
     def apply(self, r, omega0=None, omega=None, gamma=None):
@@ -324,7 +325,8 @@ class Hierarchy:
         b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(self.sizes[-1])
         m = self.sizes[0]
         b[:m] = r
-        _cycle(self.ro, self.ptr, self.mid, self.idx0, self.val0, self.idx, self.val, self.dinv, self.agg, self.chol,
+        _cycle(self.ro, unsigned(self.ptr), unsigned(self.mid), unsigned(self.idx0), self.val0, unsigned(self.idx),
+               self.val, self.dinv, unsigned(self.agg), self.chol,
                OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
                GAMMA if gamma is None else gamma, b, x, t, np.empty(m))
         return x[:m].copy()
@@ -420,6 +422,11 @@ def _coarse_solve(chol, r0, n, b, x, t):
         x[r0 + i] = s / chol[i, i]
 
 
+# the entry after a row's diagonal, unsigned: ``mid[i] + ONE`` stays unsigned for uint32 and uint64
+# positions (uint64 + a plain int is a float64 in numba)
+ONE = np.uint64(1)
+
+
 @nb.njit(cache=True, parallel=PARALLEL)
 def _upper_residual_rows(ptr, mid, idx, val, x, n, u):
     """u_i = -sum_{j > i} a_ij x_j over the finest level's n rows (their parts right of the
@@ -428,7 +435,7 @@ def _upper_residual_rows(ptr, mid, idx, val, x, n, u):
         lo, hi = (n * c) // CHUNKS, (n * (c + 1)) // CHUNKS
         for i in range(lo, hi):
             s = 0.0
-            for k in range(mid[i] + 1, ptr[i + 1]):
+            for k in range(mid[i] + ONE, ptr[i + 1]):
                 s -= val[k] * x[idx[k]]
             u[i] = s
 
@@ -444,7 +451,10 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
     Rows are split at the diagonal (``mid``): the first sweep from zero needs only the lower
     part, and the residual after it only the upper part, -U x_l. The recursion runs as a loop
     over levels (numba's cache does not reload recursive functions reliably: it crashed). ``u``:
-    workspace of the finest level's size (the finest restriction's rows, formed in parallel)."""
+    workspace of the finest level's size (the finest restriction's rows, formed in parallel).
+    Each level works on views of its own rows (``xl``, ``bl``, its pointers ``pl``, ``ml``), so
+    that with unsigned ``ptr``, ``mid``, ``idx``, ``agg`` no entry's index is signed (numba tests
+    a signed index for wraparound on every access)."""
     L = ro.shape[0] - 1
     if L == 1:
         _coarse_solve(chol, 0, ro[1], b, x, t)
@@ -461,62 +471,64 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
         else:
             idx = idxc
             val = valc
+        if down and l == L - 1:
+            _coarse_solve(chol, r0, n, b, x, t)
+            down = False
+            l -= 1
+            continue
+        xl = x[r0:r0 + n]
+        bl = b[r0:r0 + n]
+        pl = ptr[r0 + l:r0 + l + n + 1]  # level l's row pointers (each level has its own end)
+        ml = mid[r0:r0 + n]
+        dl = dinv[r0:r0 + n]
+        al = agg[r0:r0 + n]
+        c0 = ro[l + 1]
+        nc = ro[l + 2] - c0
+        xc = x[c0:c0 + nc]
+        bc = b[c0:c0 + nc]
         if down:
-            if l == L - 1:
-                _coarse_solve(chol, r0, n, b, x, t)
-                down = False
-                l -= 1
-                continue
-            c0 = ro[l + 1]
-            nc = ro[l + 2] - c0
             for i in range(n):  # forward sweep from x = 0: lower part only
-                g = r0 + i
-                s = b[g]
-                for k in range(ptr[g + l], mid[g]):
-                    s -= val[k] * x[r0 + idx[k]]
-                x[g] = s * dinv[g]
+                s = bl[i]
+                for k in range(pl[i], ml[i]):
+                    s -= val[k] * xl[idx[k]]
+                xl[i] = s * dl[i]
             for I in range(nc):  # restriction of the residual -U x
-                b[c0 + I] = 0.0
+                bc[I] = 0.0
             if l == 0:  # the finest level's rows in parallel into u, then scattered in row order
                 _upper_residual_rows(ptr, mid, idx0, val0, x, n, u)
                 for i in range(n):
-                    b[c0 + agg[i]] += u[i]
+                    bc[al[i]] += u[i]
             else:
                 for i in range(n):
-                    g = r0 + i
                     s = 0.0
-                    for k in range(mid[g] + 1, ptr[g + l + 1]):
-                        s -= val[k] * x[r0 + idx[k]]
-                    b[c0 + agg[g]] += s
+                    for k in range(ml[i] + ONE, pl[i + 1]):
+                        s -= val[k] * xl[idx[k]]
+                    bc[al[i]] += s
             count[l] = 0
             l += 1
             continue
         # back on level l from level l + 1
-        c0 = ro[l + 1]
-        nc = ro[l + 2] - c0
         om = omega0 if l == 0 else omega
         for i in range(n):
-            x[r0 + i] += om * x[c0 + agg[r0 + i]]
+            xl[i] += om * xc[al[i]]
         count[l] += 1
         visits = 1 if (l == 0 or l + 2 == L) else gamma
         if count[l] < visits:  # the next visit corrects the new residual b_l - A_l x_l
             for I in range(nc):
-                b[c0 + I] = 0.0
+                bc[I] = 0.0
             for i in range(n):
-                g = r0 + i
-                s = b[g]
-                for k in range(ptr[g + l], ptr[g + l + 1]):
-                    s -= val[k] * x[r0 + idx[k]]
-                b[c0 + agg[g]] += s
+                s = bl[i]
+                for k in range(pl[i], pl[i + 1]):
+                    s -= val[k] * xl[idx[k]]
+                bc[al[i]] += s
             l += 1
             down = True
             continue
         for i in range(n - 1, -1, -1):  # backward sweep
-            g = r0 + i
-            s = b[g]
-            for k in range(ptr[g + l], ptr[g + l + 1]):
-                s -= val[k] * x[r0 + idx[k]]
-            x[g] += s * dinv[g]
+            s = bl[i]
+            for k in range(pl[i], pl[i + 1]):
+                s -= val[k] * xl[idx[k]]
+            xl[i] += s * dl[i]
         if l == 0:
             return
         l -= 1

@@ -1010,8 +1010,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
         tau = MIC_TAU if preconditioner == "mic" else 0.0
         lptr, lidx, lval, uptr, uidx, uval, d, e, sinv = _eisenstat_setup(A.indptr, A.indices, A.data, diag_pos,
                                                                           perm, bounds, omega, tau, MIC_SIGMA)
-        it, res = pcg_eisenstat(A.indptr, A.indices, A.data, perm, bounds, lptr, lidx, lval, uptr, uidx, uval, d, e, sinv,
-                                b, x, rtol, maxiter)
+        it, res = pcg_eisenstat(unsigned(A.indptr), unsigned(A.indices), A.data, unsigned(perm), bounds, unsigned(lptr),
+                                unsigned(lidx), lval, unsigned(uptr), unsigned(uidx), uval, d, e, sinv, b, x, rtol, maxiter)
         return x, int(it), float(res)
     if preconditioner == "ic0":
         if REORDER and A.shape[0] > 1:
