@@ -207,8 +207,8 @@ class NeighborList:
         rows = np.empty((n, self._cap), np.int32)
         ps = pos[order]
         while True:
-            _fill_rows(pos, ps, cid, order, start, self.ncell, self.periodic, self.period, r2, self._full,
-                       rows, self._cnt, self.reach, r2s)
+            _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
+                       self._full, rows, self._cnt, self.reach, r2s)
             most = int(self._cnt.max()) if n else 0
             if most <= self._cap:
                 break
@@ -279,7 +279,7 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
                 d = min_image(d, period[2])
             r2 += d * d
         if r2 < r2max:
-            j = order[q]
+            j = np.int64(order[q])  # signed for the short mark -1 - j (order may be an unsigned view)
             if j != i:
                 if w < cap:
                     nbr[i, w] = -1 - j if r2 < r2short else j
@@ -314,7 +314,7 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
         if period[a] > 0.0:
             anyper = True
     for k in nb.prange(n):
-        i = order[k]
+        i = np.int64(order[k])
         c = cid[i]
         cl = c % nl
         c //= nl
@@ -412,8 +412,8 @@ class FixedNeighborList:
             self.cnt = np.empty(n, np.int32)
         ps = pos[order]
         while True:
-            _fill_rows(pos, ps, cid, order, start, self.ncell, self.periodic, self.period, r2, self.full,
-                       self.nbr, self.cnt, self.reach)
+            _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
+                       self.full, self.nbr, self.cnt, self.reach)
             most = int(self.cnt.max()) if n else 0
             if most <= self.nbr.shape[1]:
                 break
