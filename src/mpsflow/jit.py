@@ -26,3 +26,8 @@ PARALLEL = {"prange": True, "fusion": False, "comprehension": False, "setitem": 
 def unsigned(a: np.ndarray) -> np.ndarray:
     """The same non-negative index array viewed as unsigned integers of its width (no copy)."""
     return a.view(np.uint32 if a.dtype.itemsize == 4 else np.uint64)
+
+
+# an unsigned 1 for positions read from unsigned views: ``k += ONE`` keeps k unsigned (uint64 plus a
+# plain int is a float64 in numba, which cannot index)
+ONE = np.uint64(1)

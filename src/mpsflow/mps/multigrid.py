@@ -26,7 +26,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import PARALLEL, unsigned
+from ..jit import ONE, PARALLEL, unsigned
 from ..neighbors import _bin
 from .operators import CHUNKS
 
@@ -420,11 +420,6 @@ def _coarse_solve(chol, r0, n, b, x, t):
         for j in range(i + 1, n):
             s -= chol[j, i] * x[r0 + j]
         x[r0 + i] = s / chol[i, i]
-
-
-# the entry after a row's diagonal, unsigned: ``mid[i] + ONE`` stays unsigned for uint32 and uint64
-# positions (uint64 + a plain int is a float64 in numba)
-ONE = np.uint64(1)
 
 
 @nb.njit(cache=True, parallel=PARALLEL)

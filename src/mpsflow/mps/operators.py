@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import PARALLEL
+from ..jit import ONE, PARALLEL, unsigned
 from ..neighbors import distance2, min_image
 
 
@@ -571,6 +571,7 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
 
     The 2D and the other dimensions' rows are separate compiled kernels, so that a case compiles only
     its own (the two in one kernel cost 11 s of cold compile)."""
+    start = unsigned(start)  # the entry positions k unsigned: no wraparound test on each write
     if pos.shape[1] == 2:
         return _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period,
                                           col, val)
@@ -668,12 +669,12 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
             val[k, 0] = f * e0
             val[k, 1] = f * e1
             col[k] = unknown[j]
-            k += 1
+            k += ONE
     if unknown[i] >= 0:
         col[k] = unknown[i]
         val[k, 0] = g0
         val[k, 1] = g1
-        k += 1
+        k += ONE
     return k
 
 
@@ -717,12 +718,12 @@ def _gradient_block_row(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm
                 val[k, a] = f * e
         if unknown[j] >= 0:
             col[k] = unknown[j]
-            k += 1
+            k += ONE
     if unknown[i] >= 0:
         col[k] = unknown[i]
         for a in range(dim):
             val[k, a] = diag[a]
-        k += 1
+        k += ONE
     stop[r] = k
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..jit import PARALLEL, unsigned
+from ..jit import ONE, PARALLEL, unsigned
 from ..neighbors import distance2, min_image
 from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
@@ -55,7 +55,8 @@ def _row_counts(pos, ptr, end, idx, re, unknown, period):
 def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, row_start, low, indices, data, diag_pos,
           anchored):
     """Rows of eq 41's matrix, each as [entries left of the diagonal, diagonal, entries right of
-    it] (neighbour order within each part): the multigrid uses them so, without a copy."""
+    it] (neighbour order within each part): the multigrid uses them so, without a copy. ``row_start``
+    and ``low`` unsigned (the entry positions then need no wraparound test)."""
     n, dim = pos.shape
     for i in nb.prange(n):
         u = unknown[i]
@@ -65,7 +66,7 @@ def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, ro
         w0 = kl + low[u]
         diag_pos[u] = w0
         indices[w0] = u
-        ku = w0 + 1
+        ku = w0 + ONE
         s = 0.0
         anch = False
         for q in range(ptr[i], end[i]):
@@ -83,11 +84,11 @@ def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, ro
                 if uj < u:
                     indices[kl] = uj
                     data[kl] = -c
-                    kl += 1
+                    kl += ONE
                 else:
                     indices[ku] = uj
                     data[ku] = -c
-                    ku += 1
+                    ku += ONE
             else:
                 anch = True
         data[w0] = s + diag_add
@@ -143,8 +144,8 @@ def assemble_ppe(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_
     data = np.empty(nnz)
     diag_pos = np.empty(n_unknown, np.int64)
     anchored = np.zeros(n_unknown, np.bool_)
-    _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, indptr, low, indices, data, diag_pos,
-          anchored)
+    _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, unsigned(indptr), unsigned(low), indices,
+          data, diag_pos, anchored)
     A = sp.csr_matrix((data, indices, indptr), shape=(n_unknown, n_unknown))
     return A, diag_pos, anchored
 
