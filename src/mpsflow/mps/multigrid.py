@@ -428,9 +428,9 @@ def _upper_residual_rows(ptr, mid, idx, val, x, n, u):
     diagonal), in parallel, each row's sum in order (as the serial loop: the same bits)."""
     for c in nb.prange(CHUNKS):
         lo, hi = (n * c) // CHUNKS, (n * (c + 1)) // CHUNKS
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             s = 0.0
-            for k in range(mid[i] + ONE, ptr[i + 1]):
+            for k in range(mid[i] + ONE, ptr[i + ONE]):
                 s -= val[k] * x[idx[k]]
             u[i] = s
 
@@ -536,9 +536,9 @@ def _residual_rows(indptr, indices, data, b, x, r):
     m = r.shape[0]
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             s = b[i]
-            for k in range(indptr[i], indptr[i + 1]):
+            for k in range(indptr[i], indptr[i + ONE]):
                 s -= data[k] * x[indices[k]]
             r[i] = s
 
@@ -549,9 +549,9 @@ def _product_rows(indptr, indices, data, p, q):
     m = q.shape[0]
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             s = 0.0
-            for k in range(indptr[i], indptr[i + 1]):
+            for k in range(indptr[i], indptr[i + ONE]):
                 s += data[k] * p[indices[k]]
             q[i] = s
 

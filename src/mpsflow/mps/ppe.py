@@ -245,9 +245,9 @@ def _matvec_dot_blocks(indptr, indices, data, p, q, part):
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
         acc = 0.0
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             s = 0.0
-            for k in range(indptr[i], indptr[i + 1]):
+            for k in range(indptr[i], indptr[i + ONE]):
                 s += data[k] * p[indices[k]]
             q[i] = s
             acc += p[i] * s
@@ -265,7 +265,7 @@ def _cg_update(y, r, p, q, dinv, a, part):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
         rz = 0.0
         rr = 0.0
-        for j in range(lo, hi):
+        for j in range(np.uint64(lo), np.uint64(hi)):
             y[j] += a * p[j]
             rj = r[j] - a * q[j]
             r[j] = rj
@@ -286,7 +286,7 @@ def _residual_dots(r, dinv):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
         a = 0.0
         b = 0.0
-        for j in range(lo, hi):
+        for j in range(np.uint64(lo), np.uint64(hi)):
             a += r[j] * (dinv[j] * r[j])
             b += r[j] * r[j]
         rz += a
@@ -300,7 +300,7 @@ def _cg_direction(p, r, dinv, beta):
     m = p.shape[0]
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        for j in range(lo, hi):
+        for j in range(np.uint64(lo), np.uint64(hi)):
             p[j] = dinv[j] * r[j] + beta * p[j]
 
 
