@@ -206,7 +206,7 @@ def _laplacian_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             s0 = 0.0
@@ -238,7 +238,7 @@ def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             if k == 3 and dim == 3:  # the 3D velocity's
@@ -295,7 +295,7 @@ def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, n, nc)
         d = np.empty(dim)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             mom = 0.0
@@ -334,7 +334,7 @@ def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
         d = np.empty(dim)  # scratch, one per block of particles
         g = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             ref = phi[i]
@@ -395,7 +395,7 @@ def collide(pos, vel, ptr, end, idx, dist, restitution, moving, solid, dt, perio
     for c in nb.prange(nc):
         e = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not moving[i]:
                 continue
             for q in range(ptr[i], end[i]):
@@ -460,7 +460,7 @@ def neighbor_offset(pos, ptr, end, idx, re, src, dst, period):
     for c in nb.prange(nc):
         s = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             s[:] = 0.0
@@ -488,7 +488,7 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             s = 0.0
@@ -799,7 +799,7 @@ def _sum_chunks(buf):
     out = np.empty(m)
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
-        for j in range(lo, hi):
+        for j in range(np.uint64(lo), np.uint64(hi)):
             s = 0.0
             for t in range(SCATTER_CHUNKS):
                 s += buf[t, j]
@@ -914,7 +914,7 @@ def blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out):
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
         acc = 0.0
-        for j in range(lo, hi):
+        for j in range(np.uint64(lo), np.uint64(hi)):
             s = 0.0
             for t in range(SCATTER_CHUNKS):
                 s += buf[t, j]
@@ -954,7 +954,7 @@ def number_density_with_gradient(pos, ptr, end, idx, re, src, dst, period):
     for c in nb.prange(nc):
         d = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             s = 0.0
@@ -991,7 +991,7 @@ def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
         d0 = np.empty(dim)
         d1 = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             a[:] = 0.0
@@ -1089,7 +1089,7 @@ def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, perio
     nc = chunk_count(n)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if dst[i]:
                 _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out)
     return out
@@ -1107,7 +1107,7 @@ def _gradient_renormalised_nd(pos, phi, ptr, end, idx, re, coef, src, dst, perio
         m = np.empty((dim, dim))
         L = np.empty((dim, dim))
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             g[:] = 0.0
@@ -1145,7 +1145,7 @@ def near_mask(pos, ptr, end, idx, re, marked, dst, period):
     nc = chunk_count(n)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not dst[i]:
                 continue
             if marked[i]:
@@ -1177,7 +1177,7 @@ def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, peri
     for c in nb.prange(nc):
         e = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not moving[i]:
                 continue
             for q in range(ptr[i], end[i]):
@@ -1245,7 +1245,7 @@ def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, mo
     for c in nb.prange(nc):
         e = np.empty(dim)
         lo, hi = chunk_range(c, n, nc)
-        for i in range(lo, hi):
+        for i in range(np.uint64(lo), np.uint64(hi)):
             if not moving[i]:
                 continue
             for q in range(ptr[i], end[i]):
