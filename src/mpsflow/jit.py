@@ -14,7 +14,9 @@ index for a negative value (Python's wraparound, ``a[-1]``) and adds the length 
 every access; an unsigned index needs no test. Measured (fifteenth session, eq 41's matrix at
 5.5 k unknowns, 153 k entries, one thread): q = A p took 228 us with int64 row pointers and
 int32 columns, 162 us with uint32 columns, 95 us with both unsigned (scipy's C++ loop 130 us);
-the same bits.
+the same bits. For the same reason a loop over a block of rows or particles whose start is
+computed (``lo = (n * c) // CHUNKS``) runs as ``range(np.uint64(lo), np.uint64(hi))``: numba does
+not know such a start is non-negative, and tests every access through the loop variable.
 """
 
 import numpy as np
