@@ -279,7 +279,7 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
                 d = min_image(d, period[2])
             r2 += d * d
         if r2 < r2max:
-            j = np.int64(order[q])  # signed for the short mark -1 - j (order may be an unsigned view)
+            j = np.int64(order[q])  # signed for the short mark -1 - j (``order`` is an unsigned view)
             if j != i:
                 if w < cap:
                     nbr[i, w] = -1 - j if r2 < r2short else j

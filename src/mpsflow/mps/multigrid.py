@@ -312,12 +312,17 @@ class Hierarchy:
             ptrs[l] = idxs[l] = vals[l] = None  # copied: let the level's own arrays go (the set-up's peak)
         self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int32)
 
+    def _cycle_args(self, omega0, omega, gamma):
+        """The levels and the cycle's parameters as ``_cycle`` takes them: the index arrays as
+        unsigned views (no wraparound test in the sweeps), None for the module's defaults."""
+        return (self.ro, unsigned(self.ptr), unsigned(self.mid), unsigned(self.idx0), self.val0, unsigned(self.idx),
+                self.val, self.dinv, unsigned(self.agg), self.chol, OMEGA_FINE if omega0 is None else omega0,
+                OMEGA if omega is None else omega, GAMMA if gamma is None else gamma)
+
     def pcg(self, A, b, x, rtol, maxiter, omega0=None, omega=None, gamma=None):
         """CG on A x = b preconditioned by this hierarchy, x updated in place; (iterations, residual)."""
-        return pcg_mg(unsigned(A.indptr), unsigned(A.indices), A.data, self.ro, unsigned(self.ptr), unsigned(self.mid),
-                      unsigned(self.idx0), self.val0, unsigned(self.idx), self.val, self.dinv, unsigned(self.agg), self.chol,
-                      OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
-                      GAMMA if gamma is None else gamma, b, x, rtol, maxiter)
+        return pcg_mg(unsigned(A.indptr), unsigned(A.indices), A.data, *self._cycle_args(omega0, omega, gamma), b, x,
+                      rtol, maxiter)
 
     def apply(self, r, omega0=None, omega=None, gamma=None):
         """z = M^-1 r, one cycle (for tests and inspection)."""
@@ -325,10 +330,7 @@ class Hierarchy:
         b, x, t = np.zeros(tot), np.zeros(tot), np.zeros(self.sizes[-1])
         m = self.sizes[0]
         b[:m] = r
-        _cycle(self.ro, unsigned(self.ptr), unsigned(self.mid), unsigned(self.idx0), self.val0, unsigned(self.idx),
-               self.val, self.dinv, unsigned(self.agg), self.chol,
-               OMEGA_FINE if omega0 is None else omega0, OMEGA if omega is None else omega,
-               GAMMA if gamma is None else gamma, b, x, t, np.empty(m))
+        _cycle(*self._cycle_args(omega0, omega, gamma), b, x, t, np.empty(m))
         return x[:m].copy()
 
     def prolongation(self, l):
