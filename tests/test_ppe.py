@@ -264,10 +264,13 @@ def _small_system():
     return A, dp, pos[~surface], l0
 
 
-@pytest.mark.parametrize("with_positions", [True, False])
-def test_multigrid_hierarchy_is_galerkin_and_preconditioner_spd(with_positions):
+@pytest.mark.parametrize("with_positions,blocked", [(True, False), (False, False), (True, True)])
+def test_multigrid_hierarchy_is_galerkin_and_preconditioner_spd(with_positions, blocked):
+    """blocked: every level sweeps in multigrid.SWEEP_BLOCKS blocks side by side (block Gauss-Seidel,
+    the backward sweep the forward one's adjoint): the cycle stays symmetric positive definite."""
     A, dp, pos, l0 = _small_system()
-    H = mg.Hierarchy(A, pos, l0, coarse_size=40) if with_positions else mg.Hierarchy(A, coarse_size=40)
+    kw = {"coarse_size": 40, "block_sweeps_from": 0 if blocked else mg.BLOCK_SWEEPS_FROM}
+    H = mg.Hierarchy(A, pos, l0, **kw) if with_positions else mg.Hierarchy(A, **kw)
     assert H.levels >= 3
     for l in range(H.levels - 1):  # A_{l+1} = P^T A_l P, exactly the sums
         P = H.prolongation(l)
@@ -281,6 +284,35 @@ def test_multigrid_hierarchy_is_galerkin_and_preconditioner_spd(with_positions):
     # the preconditioned spectrum is well clustered: M^-1 A's condition number is small
     ev_pa = np.sort(np.linalg.eigvals(Minv @ A.toarray()).real)
     assert ev_pa[0] > 0 and ev_pa[-1] / ev_pa[0] < 10
+
+
+def test_block_sweeps_solve_eq41_in_as_few_iterations_and_the_same_bits_on_one_and_two_threads(dam_break_sizes):
+    """Every level's sweeps in blocks side by side (block_sweeps_from = 0, the path of systems from
+    multigrid.BLOCK_SWEEPS_FROM unknowns on): eq 41 solved to 1e-8, the direct solution, at most one
+    iteration more than the serial sweeps, and the same bits on one and two numba threads (the
+    block count is fixed; the other blocks' unknowns are read from a copy, not while they change)."""
+    import numba
+
+    A, dp, b, x0, pos, l0 = dam_break_sizes[0.5]
+    xd = spla.spsolve(A.tocsc(), b)
+    serial = mg.Hierarchy(A, pos, l0)
+    xs = np.zeros_like(b)
+    it_serial, _ = serial.pcg(A, b, xs, 1e-8, 5000)
+    out = []
+    for threads in (1, 2) if numba.config.NUMBA_NUM_THREADS >= 2 else (1,):
+        numba.set_num_threads(threads)
+        H = mg.Hierarchy(A, pos, l0, block_sweeps_from=0)
+        x = np.zeros_like(b)
+        it, res = H.pcg(A, b, x, 1e-8, 5000)
+        out.append((x, it, res))
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    x, it, res = out[0]
+    assert np.linalg.norm(b - A @ x) / np.linalg.norm(b) <= 1e-8 * (1 + 1e-6)
+    assert np.linalg.norm(x - xd) / np.linalg.norm(xd) < 1e-6
+    assert it <= it_serial + 1, (it, it_serial)
+    assert not np.array_equal(x, xs)  # the blocked path did run
+    for x2, it2, res2 in out[1:]:
+        assert np.array_equal(x, x2) and (it, res) == (it2, res2)
 
 
 def test_simulation_runs_with_multigrid():

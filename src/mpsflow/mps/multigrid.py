@@ -16,10 +16,18 @@ backward after, the coarse correction scaled by 1.9 on the finest level and 1.4 
 over-correction that plain aggregation needs): a V-cycle on the finest level and a W-cycle
 (``gamma`` = 2 coarse corrections) below it, which keeps the iteration count flat in N (11-14
 from 5 k to 1.3 M unknowns) for 10-25% more than the V-cycle's cost. It is symmetric and
-positive definite, so CG stays valid. The set-up and the Gauss-Seidel sweeps are serial (on the
-shared 2-core machine the ``prange`` kernels lost against serial ones, docs/performance.md); CG's
-products with A and the finest level's restriction, whose rows are independent, run on all
-threads, each row summed in the serial order (the same answer on any thread count).
+positive definite, so CG stays valid. The set-up is serial (on the shared 2-core machine the
+``prange`` kernels lost against serial ones, docs/performance.md); CG's products with A and the
+finest level's restriction, whose rows are independent, run on all threads, each row summed in
+the serial order (the same answer on any thread count).
+
+On levels of BLOCK_SWEEPS_FROM rows or more the Gauss-Seidel sweeps run in SWEEP_BLOCKS row blocks
+side by side (block Gauss-Seidel: each block sweeps its own rows, the other blocks' unknowns held
+at their values before the sweep), the backward sweep being the forward one's adjoint, so the
+cycle stays symmetric; there the residuals, the prolongation and CG's vector passes run on all
+threads too, the dot products over CHUNKS fixed blocks summed in block order. The block count is
+fixed, so the answer is the same on any thread count; smaller systems keep the serial sweeps and
+their bits.
 """
 from __future__ import annotations
 
@@ -36,6 +44,12 @@ OMEGA_FINE = 1.9  # over-correction factor of the coarse-grid correction on the 
 OMEGA = 1.4  # and on the coarser levels
 GAMMA = 2  # coarse corrections per level below the finest (2: W-cycle there)
 MAX_LEVELS = 30
+# Levels with this many rows or more sweep in SWEEP_BLOCKS blocks of rows side by side (see the module
+# docstring). Measured (sixteenth session, 2-core VM, the 1.3 M-unknown eq 41 system of dam_break_2d
+# at l0/16): the same 11 CG iterations; the finest level's forward sweep 29-40 -> 24-28 ms, its
+# backward sweep 34-62 -> 21-33 ms
+SWEEP_BLOCKS = 2
+BLOCK_SWEEPS_FROM = 50_000
 
 
 @nb.njit(cache=True)
@@ -248,7 +262,9 @@ class Hierarchy:
     level is solved by the dense Cholesky factor ``chol``.
     """
 
-    def __init__(self, A, pos=None, spacing=None, cell=CELL, coarse_size=COARSE_SIZE, theta=0.25):
+    def __init__(self, A, pos=None, spacing=None, cell=CELL, coarse_size=COARSE_SIZE, theta=0.25,
+                 block_sweeps_from=BLOCK_SWEEPS_FROM):
+        self.block_sweeps_from = int(block_sweeps_from)
         ptrs, idxs, vals, aggs = [], [], [], []
         ptr, idx, val = A.indptr, A.indices, A.data
         coords = None
@@ -317,7 +333,7 @@ class Hierarchy:
         unsigned views (no wraparound test in the sweeps), None for the module's defaults."""
         return (self.ro, unsigned(self.ptr), unsigned(self.mid), unsigned(self.idx0), self.val0, unsigned(self.idx),
                 self.val, self.dinv, unsigned(self.agg), self.chol, OMEGA_FINE if omega0 is None else omega0,
-                OMEGA if omega is None else omega, GAMMA if gamma is None else gamma)
+                OMEGA if omega is None else omega, GAMMA if gamma is None else gamma, self.block_sweeps_from)
 
     def pcg(self, A, b, x, rtol, maxiter, omega0=None, omega=None, gamma=None):
         """CG on A x = b preconditioned by this hierarchy, x updated in place; (iterations, residual)."""
@@ -437,21 +453,78 @@ def _upper_residual_rows(ptr, mid, idx, val, x, n, u):
             u[i] = s
 
 
+@nb.njit(cache=True, parallel=PARALLEL)
+def _forward_sweep_blocks(pl, ml, idx, val, bl, xl, dl):
+    """A forward Gauss-Seidel sweep from x = 0 over one level's rows in SWEEP_BLOCKS fixed blocks
+    side by side: each block's rows use their lower part within the block (the other blocks'
+    unknowns are still 0 for it)."""
+    n = bl.shape[0]
+    for c in nb.prange(SWEEP_BLOCKS):
+        lo, hi = np.uint64((n * c) // SWEEP_BLOCKS), np.uint64((n * (c + 1)) // SWEEP_BLOCKS)
+        for i in range(lo, hi):
+            s = bl[i]
+            for k in range(pl[i], ml[i]):
+                j = idx[k]
+                if j >= lo:
+                    s -= val[k] * xl[j]
+            xl[i] = s * dl[i]
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _backward_sweep_blocks(pl, idx, val, bl, xl, dl, xs):
+    """A backward Gauss-Seidel sweep over one level's rows in SWEEP_BLOCKS fixed blocks side by
+    side, the adjoint of ``_forward_sweep_blocks``: each block's rows use the block's current
+    unknowns and the other blocks' values before the sweep (``xs``, a copy of ``xl``)."""
+    n = bl.shape[0]
+    for c in nb.prange(SWEEP_BLOCKS):
+        lo, hi = np.uint64((n * c) // SWEEP_BLOCKS), np.uint64((n * (c + 1)) // SWEEP_BLOCKS)
+        span = hi - lo
+        for t in range(span):
+            i = hi - ONE - t
+            s = bl[i]
+            for k in range(pl[i], pl[i + ONE]):
+                j = idx[k]
+                s -= val[k] * (xl[j] if j - lo < span else xs[j])  # unsigned: j < lo wraps past span
+            xl[i] += s * dl[i]
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _copy_rows(dst, src):
+    """dst[:n] = src (n = src's length), in parallel."""
+    n = src.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (n * c) // CHUNKS, (n * (c + 1)) // CHUNKS
+        for i in range(np.uint64(lo), np.uint64(hi)):
+            dst[i] = src[i]
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _prolong_rows(xl, xc, al, om):
+    """x_l += om P x_{l+1} (P piecewise constant: row i's aggregate al[i]), in parallel."""
+    n = xl.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (n * c) // CHUNKS, (n * (c + 1)) // CHUNKS
+        for i in range(np.uint64(lo), np.uint64(hi)):
+            xl[i] += om * xc[al[i]]
+
+
 @nb.njit(cache=True)
-def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, b, x, t, u):
+def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, block_from, b, x, t, u):
     """x_0 = M^-1 b_0, one cycle. On each level l (from x_l = 0): a forward Gauss-Seidel sweep,
     coarse corrections x_l += omega P x_{l+1} (``omega0`` on the finest level; one correction
     there and above the coarsest,
     which is solved exactly; ``gamma`` elsewhere, each on the new residual), a backward sweep:
-    a symmetric positive definite operator.
+    a symmetric positive definite operator. Levels of ``block_from`` rows or more sweep in
+    SWEEP_BLOCKS blocks side by side (``_forward_sweep_blocks``, ``_backward_sweep_blocks``) and
+    form their residuals and prolongation in parallel.
 
-    Rows are split at the diagonal (``mid``): the first sweep from zero needs only the lower
+    Rows are split at the diagonal (``mid``): the first serial sweep from zero needs only the lower
     part, and the residual after it only the upper part, -U x_l. The recursion runs as a loop
     over levels (numba's cache does not reload recursive functions reliably: it crashed). ``u``:
-    workspace of the finest level's size (the finest restriction's rows, formed in parallel).
-    Each level works on views of its own rows (``xl``, ``bl``, its pointers ``pl``, ``ml``), so
-    that with unsigned ``ptr``, ``mid``, ``idx``, ``agg`` no entry's index is signed (numba tests
-    a signed index for wraparound on every access)."""
+    workspace of the finest level's size (the finest restriction's rows, formed in parallel, and
+    the block sweeps' copy of x_l). Each level works on views of its own rows (``xl``, ``bl``, its
+    pointers ``pl``, ``ml``), so that with unsigned ``ptr``, ``mid``, ``idx``, ``agg`` no entry's
+    index is signed (numba tests a signed index for wraparound on every access)."""
     L = ro.shape[0] - 1
     if L == 1:
         _coarse_solve(chol, 0, ro[1], b, x, t)
@@ -473,6 +546,7 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
             down = False
             l -= 1
             continue
+        blocked = n >= block_from
         xl = x[r0:r0 + n]
         bl = b[r0:r0 + n]
         pl = ptr[r0 + l:r0 + l + n + 1]  # level l's row pointers (each level has its own end)
@@ -483,49 +557,68 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
         nc = ro[l + 2] - c0
         xc = x[c0:c0 + nc]
         bc = b[c0:c0 + nc]
+        ul = u[:n]
         if down:
-            for i in range(n):  # forward sweep from x = 0: lower part only
-                s = bl[i]
-                for k in range(pl[i], ml[i]):
-                    s -= val[k] * xl[idx[k]]
-                xl[i] = s * dl[i]
-            for I in range(nc):  # restriction of the residual -U x
+            for I in range(nc):  # restriction of the residual after the sweep
                 bc[I] = 0.0
-            if l == 0:  # the finest level's rows in parallel into u, then scattered in row order
-                _upper_residual_rows(ptr, mid, idx0, val0, x, n, u)
+            if blocked:  # the other blocks' lower parts are not in the sweep: the whole residual
+                _forward_sweep_blocks(pl, ml, idx, val, bl, xl, dl)
+                _residual_rows(pl, idx, val, bl, xl, ul)
                 for i in range(n):
-                    bc[al[i]] += u[i]
+                    bc[al[i]] += ul[i]
             else:
-                for i in range(n):
-                    s = 0.0
-                    for k in range(ml[i] + ONE, pl[i + 1]):
+                for i in range(n):  # forward sweep from x = 0: lower part only
+                    s = bl[i]
+                    for k in range(pl[i], ml[i]):
                         s -= val[k] * xl[idx[k]]
-                    bc[al[i]] += s
+                    xl[i] = s * dl[i]
+                if l == 0:  # the residual -U x: the finest level's rows in parallel into u, scattered in row order
+                    _upper_residual_rows(ptr, mid, idx0, val0, x, n, u)
+                    for i in range(n):
+                        bc[al[i]] += u[i]
+                else:
+                    for i in range(n):
+                        s = 0.0
+                        for k in range(ml[i] + ONE, pl[i + 1]):
+                            s -= val[k] * xl[idx[k]]
+                        bc[al[i]] += s
             count[l] = 0
             l += 1
             continue
         # back on level l from level l + 1
         om = omega0 if l == 0 else omega
-        for i in range(n):
-            xl[i] += om * xc[al[i]]
+        if blocked:
+            _prolong_rows(xl, xc, al, om)
+        else:
+            for i in range(n):
+                xl[i] += om * xc[al[i]]
         count[l] += 1
         visits = 1 if (l == 0 or l + 2 == L) else gamma
         if count[l] < visits:  # the next visit corrects the new residual b_l - A_l x_l
             for I in range(nc):
                 bc[I] = 0.0
-            for i in range(n):
-                s = bl[i]
-                for k in range(pl[i], pl[i + 1]):
-                    s -= val[k] * xl[idx[k]]
-                bc[al[i]] += s
+            if blocked:
+                _residual_rows(pl, idx, val, bl, xl, ul)
+                for i in range(n):
+                    bc[al[i]] += ul[i]
+            else:
+                for i in range(n):
+                    s = bl[i]
+                    for k in range(pl[i], pl[i + 1]):
+                        s -= val[k] * xl[idx[k]]
+                    bc[al[i]] += s
             l += 1
             down = True
             continue
-        for i in range(n - 1, -1, -1):  # backward sweep
-            s = bl[i]
-            for k in range(pl[i], pl[i + 1]):
-                s -= val[k] * xl[idx[k]]
-            xl[i] += s * dl[i]
+        if blocked:
+            _copy_rows(ul, xl)
+            _backward_sweep_blocks(pl, idx, val, bl, xl, dl, ul)
+        else:
+            for i in range(n - 1, -1, -1):  # backward sweep
+                s = bl[i]
+                for k in range(pl[i], pl[i + 1]):
+                    s -= val[k] * xl[idx[k]]
+                xl[i] += s * dl[i]
         if l == 0:
             return
         l -= 1
@@ -558,17 +651,64 @@ def _product_rows(indptr, indices, data, p, q):
             q[i] = s
 
 
+@nb.njit(cache=True, parallel=PARALLEL)
+def _dot_blocks(a, b, part):
+    """a . b summed over CHUNKS fixed blocks (``part``: CHUNKS scratch), the blocks in order: the same
+    answer on any thread count."""
+    m = a.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        acc = 0.0
+        for i in range(np.uint64(lo), np.uint64(hi)):
+            acc += a[i] * b[i]
+        part[c] = acc
+    total = 0.0
+    for c in range(CHUNKS):
+        total += part[c]
+    return total
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _step_blocks(x, r, p, q, alpha, part):
+    """x += alpha p, r -= alpha q, and return r . r (summed as ``_dot_blocks``)."""
+    m = x.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        acc = 0.0
+        for i in range(np.uint64(lo), np.uint64(hi)):
+            x[i] += alpha * p[i]
+            ri = r[i] - alpha * q[i]
+            r[i] = ri
+            acc += ri * ri
+        part[c] = acc
+    total = 0.0
+    for c in range(CHUNKS):
+        total += part[c]
+    return total
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _direction_blocks(p, z, beta):
+    """p = z + beta p, in parallel."""
+    m = p.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for i in range(np.uint64(lo), np.uint64(hi)):
+            p[i] = z[i] + beta * p[i]
+
+
 @nb.njit(cache=True)
-def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, b,
-           x, rtol, maxiter):
+def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma,
+           block_from, b, x, rtol, maxiter):
     """CG preconditioned by one multigrid cycle (:func:`_cycle`) per iteration, for eq 41's
     matrix A (CSR, any row order), from the initial guess ``x`` (updated in place).
 
     Stops when the recursive residual reaches rtol ||b||, then checks the true residual
     ||b - A x|| (and goes on from x should rounding have left it above). The products with A
     run on all threads (``_residual_rows``, ``_product_rows``), row by row in the serial order;
-    the sweeps and the dot products are serial, in a fixed order: the same answer on any thread
-    count. Returns (iterations, true relative residual)."""
+    below ``block_from`` unknowns the sweeps and the dot products are serial, from it on the
+    vector passes are parallel and the dot products summed over fixed blocks; both in a fixed
+    order: the same answer on any thread count. Returns (iterations, true relative residual)."""
     m = b.shape[0]
     bb = 0.0
     for i in range(m):
@@ -577,48 +717,69 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
     if bnorm == 0.0:
         x[:] = 0.0
         return 0, 0.0
+    par = m >= block_from
+    part = np.empty(CHUNKS)
     tot = ro[ro.shape[0] - 1]
     wb = np.empty(tot)
     wx = np.empty(tot)
     wt = np.empty(ro[ro.shape[0] - 1] - ro[ro.shape[0] - 2])  # the coarsest level's only
     r = wb[:m]  # the finest level's right side is CG's residual
+    z = wx[:m]  # and its answer CG's preconditioned residual
     p = np.empty(m)
     q = np.empty(m)  # also the cycle's workspace (free while it runs)
     it = 0
     while True:
         _residual_rows(indptr, indices, data, b, x, r)
-        rr = 0.0
-        for i in range(m):
-            rr += r[i] * r[i]
+        if par:
+            rr = _dot_blocks(r, r, part)
+        else:
+            rr = 0.0
+            for i in range(m):
+                rr += r[i] * r[i]
         res = np.sqrt(rr) / bnorm
         if res <= rtol or it >= maxiter:
             return it, res
-        _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt, q)
-        rz = 0.0
-        for i in range(m):
-            p[i] = wx[i]
-            rz += r[i] * wx[i]
+        _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, block_from, wb, wx, wt,
+               q)
+        if par:
+            _copy_rows(p, z)
+            rz = _dot_blocks(r, z, part)
+        else:
+            rz = 0.0
+            for i in range(m):
+                p[i] = z[i]
+                rz += r[i] * z[i]
         while it < maxiter:
             _product_rows(indptr, indices, data, p, q)
-            pq = 0.0
-            for i in range(m):
-                pq += p[i] * q[i]
-            alpha = rz / pq
-            rr = 0.0
-            for i in range(m):
-                x[i] += alpha * p[i]
-                ri = r[i] - alpha * q[i]
-                r[i] = ri
-                rr += ri * ri
+            if par:
+                alpha = rz / _dot_blocks(p, q, part)
+                rr = _step_blocks(x, r, p, q, alpha, part)
+            else:
+                pq = 0.0
+                for i in range(m):
+                    pq += p[i] * q[i]
+                alpha = rz / pq
+                rr = 0.0
+                for i in range(m):
+                    x[i] += alpha * p[i]
+                    ri = r[i] - alpha * q[i]
+                    r[i] = ri
+                    rr += ri * ri
             it += 1
             if np.sqrt(rr) <= rtol * bnorm:
                 break
-            _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, wb, wx, wt, q)
-            rz_new = 0.0
-            for i in range(m):
-                rz_new += r[i] * wx[i]
+            _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, block_from, wb, wx,
+                   wt, q)
+            if par:
+                rz_new = _dot_blocks(r, z, part)
+            else:
+                rz_new = 0.0
+                for i in range(m):
+                    rz_new += r[i] * z[i]
             beta = rz_new / rz
             rz = rz_new
-            for i in range(m):
-                p[i] = wx[i] + beta * p[i]
-
+            if par:
+                _direction_blocks(p, z, beta)
+            else:
+                for i in range(m):
+                    p[i] = z[i] + beta * p[i]

@@ -154,24 +154,34 @@ def assemble_ppe(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_
 def _reach_from_anchors(indptr, indices, anchored):
     """Rows connected (through the matrix graph) to a row with a Dirichlet neighbour.
 
-    A forward and a backward sweep first mark each row at its first marked neighbour (a row
-    stops scanning there: at 5 k particles 15-25 us against 250 us for a search that scans every
-    reached row whole); a depth-first search from the rows still unmarked that have a marked
-    neighbour, through the unmarked rows, then makes the set exact (what the sweeps missed, a
-    floating cluster's rows stay unmarked)."""
+    A backward sweep over the rows, each scanned from its last entry, then a forward sweep, each
+    row scanned from its first, mark each row at its first marked neighbour (a row stops scanning
+    there). The particles are numbered in cell order, so the free surface's anchored rows lie at
+    the high numbers and at each row's high columns: at 5 k particles the backward sweep scanned
+    4.7 k of 150 k entries, the forward sweep first 114 k. A depth-first search from the rows
+    still unmarked that have a marked neighbour, through the unmarked rows, then makes the set
+    exact (what the sweeps missed; a floating cluster's rows stay unmarked)."""
     m = anchored.shape[0]
     seen = anchored.copy()
     if not anchored.any():
         return seen
-    for sweep in range(2):
-        for t in range(m):
-            u = t if sweep == 0 else m - 1 - t
-            if seen[u]:
-                continue
-            for k in range(indptr[u], indptr[u + 1]):
-                if seen[indices[k]]:
-                    seen[u] = True
-                    break
+    mu = np.uint64(m)
+    for t in range(mu):  # backward, each row from its last entry
+        u = mu - ONE - t
+        if seen[u]:
+            continue
+        lo, hi = indptr[u], indptr[u + ONE]
+        for j in range(hi - lo):
+            if seen[indices[hi - ONE - j]]:
+                seen[u] = True
+                break
+    for u in range(mu):  # forward, each row from its first entry
+        if seen[u]:
+            continue
+        for k in range(indptr[u], indptr[u + ONE]):
+            if seen[indices[k]]:
+                seen[u] = True
+                break
     stack = np.empty(m, np.int64)
     top = 0
     for u in range(m):
@@ -204,7 +214,7 @@ def anchor_floating_clusters(A, diag_pos, anchored, key, anchor_value) -> int:
     free-surface neighbour: ``anchor_value`` is added to its diagonal. Returns the
     number of clusters anchored.
     """
-    reached = _reach_from_anchors(A.indptr, A.indices, anchored)
+    reached = _reach_from_anchors(unsigned(A.indptr), unsigned(A.indices), anchored)
     if reached.all():
         return 0
     rest = np.flatnonzero(~reached)
