@@ -47,7 +47,7 @@ def capture(case, overrides, steps, cache: Path):
         last = {}
         real = mps_solver.solve_spd
 
-        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, **kw):
             last["sys"] = (A.copy(), diag_pos.copy(), np.array(b), np.array(x0))
             return real(A, diag_pos, b, x0, rtol, maxiter, "mic")
 

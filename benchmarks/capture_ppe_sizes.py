@@ -38,7 +38,7 @@ def capture(factor, steps, cache=DEFAULT_CACHE):
     last = {}
     real = mps_solver.solve_spd
 
-    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, **kw):
         last["sys"] = (A.copy(), diag_pos.copy(), np.array(b), np.array(x0), np.array(pos), spacing)
         return real(A, diag_pos, b, x0, rtol, maxiter, "mic")
 

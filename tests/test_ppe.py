@@ -29,7 +29,7 @@ def _capture(case, steps, overrides=(), with_positions=False):
     got = []
     real = mps_solver.solve_spd
 
-    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, **kw):
         sys_ = (A.copy(), diag_pos.copy(), np.array(b), np.array(x0))
         got.append(sys_ + (np.array(pos), spacing) if with_positions else sys_)
         return real(A, diag_pos, b, x0, rtol, maxiter, "mic")  # fast; the trajectory agrees to rtol
@@ -202,7 +202,7 @@ def dam_break_sizes():
         got = []
         real = mps_solver.solve_spd
 
-        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, **kw):
             got.append((A.copy(), diag_pos.copy(), np.array(b), np.array(x0), np.array(pos), spacing))
             return real(A, diag_pos, b, x0, rtol, maxiter, "mic")
 

@@ -35,7 +35,7 @@ import numba as nb
 import numpy as np
 
 from ..jit import ONE, PARALLEL, unsigned
-from ..neighbors import _bin
+from ..neighbors import bin_by_cell
 from .operators import CHUNKS
 
 CELL = 2.0  # level-1 cell width in l0
@@ -50,6 +50,8 @@ MAX_LEVELS = 30
 # backward sweep 34-62 -> 21-33 ms
 SWEEP_BLOCKS = 2
 BLOCK_SWEEPS_FROM = 50_000
+# The Galerkin products' coarse rows in this many fixed blocks side by side (each block its own marks)
+SETUP_BLOCKS = 2
 
 
 @nb.njit(cache=True)
@@ -168,45 +170,115 @@ def _greedy_aggregate(indptr, indices, data, theta):
     return agg, nc
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=PARALLEL)
+def _galerkin_counts(indptr, indices, agg, members, start, cnt, low):
+    """Entries of each coarse row I of P^T A P (``cnt``) and how many lie left of its diagonal
+    (``low``), the coarse rows in SETUP_BLOCKS fixed blocks side by side."""
+    nc = cnt.shape[0]
+    for blk in nb.prange(SETUP_BLOCKS):
+        mark = np.full(nc, -1, np.int64)
+        for c in range((nc * blk) // SETUP_BLOCKS, (nc * (blk + 1)) // SETUP_BLOCKS):
+            k = 0
+            nl = 0
+            for q in range(start[c], start[c + 1]):
+                i = members[q]
+                for p in range(indptr[i], indptr[i + ONE]):
+                    J = agg[indices[p]]
+                    if mark[J] != c:
+                        mark[J] = c
+                        k += 1
+                        nl += J < c
+            cnt[c] = k
+            low[c] = nl
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _galerkin_fill(indptr, indices, data, agg, members, start, cptr, cidx, cval):
+    """The coarse rows of P^T A P at ``cptr`` (from ``_galerkin_counts``), each row's columns in the
+    order they are first met, each entry summed in the fine entries' order; the coarse rows in
+    SETUP_BLOCKS fixed blocks side by side."""
+    nc = cptr.shape[0] - 1
+    for blk in nb.prange(SETUP_BLOCKS):
+        mark = np.full(nc, -1, np.int64)  # J's entry position in the row being filled
+        for c in range((nc * blk) // SETUP_BLOCKS, (nc * (blk + 1)) // SETUP_BLOCKS):
+            row0 = cptr[c]
+            k = row0
+            for q in range(start[c], start[c + 1]):
+                i = members[q]
+                for p in range(indptr[i], indptr[i + ONE]):
+                    J = agg[indices[p]]
+                    s = mark[J]
+                    if s >= row0:  # met before in this row (a mark from an earlier row lies below row0)
+                        cval[s] += data[p]
+                    else:
+                        mark[J] = k
+                        cidx[k] = J
+                        cval[k] = data[p]
+                        k += 1
+
+
 def _galerkin(indptr, indices, data, agg, nc):
     """A_c = P^T A P for the piecewise-constant P of ``agg``: (A_c)_IJ = sum_{i in I, j in J} A_ij.
-    Returns the coarse CSR (indptr, indices (int32), data). A first pass counts each coarse row's
-    entries, so the coarse arrays are made at their size (a buffer of the fine level's size was
-    the largest transient of a 2D step: 370 bytes a particle)."""
-    members, start = _bin(agg, nc)  # members of each aggregate (the neighbour search's counting sort)
-    mark = np.full(nc, -1, np.int64)
-    cptr = np.empty(nc + 1, np.int64)
-    k = 0
-    for c in range(nc):
-        cptr[c] = k
-        for q in range(start[c], start[c + 1]):
-            i = members[q]
-            for p in range(indptr[i], indptr[i + 1]):
-                J = agg[indices[p]]
-                if mark[J] != c:
-                    mark[J] = c
-                    k += 1
-    cptr[nc] = k
-    cidx = np.empty(k, np.int32)
-    cval = np.empty(k)
-    mark[:] = -1
-    k = 0
-    for c in range(nc):
-        row0 = k
-        for q in range(start[c], start[c + 1]):
-            i = members[q]
-            for p in range(indptr[i], indptr[i + 1]):
-                J = agg[indices[p]]
-                s = mark[J]
-                if s >= row0:
-                    cval[s] += data[p]
+    Returns the coarse CSR (indptr, indices (int32), data) and each row's entries left of its
+    diagonal. A first pass counts each coarse row's entries, so the coarse arrays are made at
+    their size (a buffer of the fine level's size was the largest transient of a 2D step: 370
+    bytes a particle)."""
+    members, start = bin_by_cell(agg, nc)  # members of each aggregate (the neighbour search's counting sort)
+    members, start = unsigned(members), unsigned(start)
+    cnt = np.empty(nc, np.int64)
+    low = np.empty(nc, np.int64)
+    _galerkin_counts(indptr, indices, agg, members, start, cnt, low)
+    cptr = np.zeros(nc + 1, np.int64)
+    np.cumsum(cnt, out=cptr[1:])
+    cidx = np.empty(int(cptr[-1]), np.int32)
+    cval = np.empty(int(cptr[-1]))
+    _galerkin_fill(indptr, indices, data, agg, members, start, cptr, cidx, cval)
+    return cptr, cidx, cval, low
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _place_rows(cptr, low, cidx, cval, e0, ptr, idx, val, mid, dinv):
+    """Copy one coarse level's rows (``_galerkin``; ``low``: each row's entries left of the diagonal)
+    into the hierarchy's arrays at entry offset ``e0``, each row as [j < i ..., diagonal, j > i ...]
+    (a stable partition, as ``_split_rows``); ``mid`` the diagonal's position, ``dinv`` its inverse."""
+    m = low.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for i in range(lo, hi):
+            a0 = cptr[i]
+            kl = a0
+            dg = a0 + low[i]
+            ku = dg + 1
+            for k in range(a0, cptr[i + 1]):
+                j = cidx[k]
+                if j < i:
+                    w = kl
+                    kl += 1
+                elif j > i:
+                    w = ku
+                    ku += 1
                 else:
-                    mark[J] = k
-                    cidx[k] = J
-                    cval[k] = data[p]
-                    k += 1
-    return cptr, cidx, cval
+                    w = dg
+                idx[w] = j
+                val[w] = cval[k]
+            ptr[i] = a0 + e0
+            mid[i] = dg + e0
+            dinv[i] = 1.0 / val[dg]
+    ptr[m] = cptr[m] + e0
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _rows_at_diagonal(indptr, diagonal, data, ptr, mid, dinv):
+    """ptr, mid and dinv of a matrix whose rows are stored [j < i ..., diagonal, j > i ...] with the
+    diagonal at ``diagonal`` (eq 41's assembled rows): no pass over the entries."""
+    m = diagonal.shape[0]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        for i in range(lo, hi):
+            ptr[i] = indptr[i]
+            mid[i] = diagonal[i]
+            dinv[i] = 1.0 / data[diagonal[i]]
+    ptr[m] = indptr[m]
 
 
 @nb.njit(cache=True)
@@ -263,9 +335,12 @@ class Hierarchy:
     """
 
     def __init__(self, A, pos=None, spacing=None, cell=CELL, coarse_size=COARSE_SIZE, theta=0.25,
-                 block_sweeps_from=BLOCK_SWEEPS_FROM):
+                 block_sweeps_from=BLOCK_SWEEPS_FROM, diagonal=None):
+        """``diagonal``: the positions of A's diagonal entries, given when each row of A is stored
+        [j < i ..., diagonal, j > i ...] (``assemble_ppe``'s rows): the finest level then takes A's
+        rows as they are without a pass over its entries to check them."""
         self.block_sweeps_from = int(block_sweeps_from)
-        ptrs, idxs, vals, aggs = [], [], [], []
+        ptrs, idxs, vals, aggs, lows = [], [], [], [], [None]
         ptr, idx, val = A.indptr, A.indices, A.data
         coords = None
         if pos is not None:
@@ -287,7 +362,8 @@ class Hierarchy:
             if nc >= m:  # no coarsening possible (e.g. one unknown per cell): stop here
                 break
             aggs.append(agg)
-            ptr, idx, val = _galerkin(unsigned(ptr), unsigned(idx), val, unsigned(agg), nc)
+            ptr, idx, val, low = _galerkin(unsigned(ptr), unsigned(idx), val, unsigned(agg), nc)
+            lows.append(low)
         self.levels = len(ptrs)
         self.sizes = [p.shape[0] - 1 for p in ptrs]
         self.nnz = [int(p[-1]) for p in ptrs]
@@ -307,8 +383,12 @@ class Hierarchy:
         m0 = self.sizes[0]
         a_ptr = np.ascontiguousarray(A.indptr, dtype=np.int64)
         a_idx = A.indices if A.indices.dtype == np.int32 else A.indices.astype(np.int32)
-        if a_idx is A.indices and _partitioned_rows(a_ptr, a_idx, A.data, self.ptr[:m0 + 1], self.mid[:m0],
-                                                    self.dinv[:m0]):
+        if diagonal is not None and a_idx is A.indices:
+            _rows_at_diagonal(unsigned(a_ptr), unsigned(np.ascontiguousarray(diagonal, dtype=np.int64)), A.data,
+                              self.ptr[:m0 + 1], self.mid[:m0], self.dinv[:m0])
+            self.idx0, self.val0 = a_idx, A.data
+        elif a_idx is A.indices and _partitioned_rows(a_ptr, a_idx, A.data, self.ptr[:m0 + 1], self.mid[:m0],
+                                                      self.dinv[:m0]):
             self.idx0, self.val0 = a_idx, A.data
         else:
             self.idx0 = np.empty(self.nnz[0], np.int32)
@@ -323,9 +403,9 @@ class Hierarchy:
         self.chol = _dense_cholesky(ptrs[-1], idxs[-1], vals[-1])
         for l in range(1, self.levels):
             r0, r1, e0, e1 = self.ro[l], self.ro[l + 1], self.no[l - 1], self.no[l]
-            _split_rows(ptrs[l], idxs[l], vals[l], e0, self.ptr[r0 + l:r1 + l + 1], self.idx[e0:e1],
-                        self.val[e0:e1], self.mid[r0:r1], self.dinv[r0:r1])
-            ptrs[l] = idxs[l] = vals[l] = None  # copied: let the level's own arrays go (the set-up's peak)
+            _place_rows(ptrs[l], lows[l], idxs[l], vals[l], e0, self.ptr[r0 + l:r1 + l + 1],
+                        self.idx[e0:e1], self.val[e0:e1], self.mid[r0:r1], self.dinv[r0:r1])
+            ptrs[l] = idxs[l] = vals[l] = lows[l] = None  # copied: let the level's own arrays go (the set-up's peak)
         self.agg = np.concatenate(aggs) if aggs else np.zeros(0, np.int32)
 
     def _cycle_args(self, omega0, omega, gamma):

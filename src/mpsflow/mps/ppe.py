@@ -968,7 +968,8 @@ AUTO_MULTIGRID_FROM = {2: 8_000, 3: 100_000}
 SPLIT_FROM = 2_000
 
 
-def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None):
+def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None,
+              partitioned=False):
     """Solve the SPD system A x = b to relative residual ``rtol``; returns (x, iterations, residual).
 
     ``x0`` is the initial guess; the residual returned is the true ||b - A x|| / ||b||
@@ -988,6 +989,10 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
       matrix: 11-14 from 5 k to 1.3 M unknowns);
     - "auto": "multigrid" from AUTO_MULTIGRID_FROM[dim] unknowns on, "mic" below (dim from
       ``pos``, 2 without it).
+
+    ``partitioned``: each row of A is stored [j < i ..., diagonal, j > i ...] with its diagonal at
+    ``diag_pos`` (``assemble_ppe``'s matrices): multigrid then uses the rows as they are without
+    checking them.
 
     ``pos`` and ``spacing`` also give "ssor", "dic" and "mic" their ordering: on two or more
     threads from SPLIT_FROM unknowns on, two domains and a separator (:func:`domain_split`)
@@ -1040,7 +1045,7 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     if preconditioner == "multigrid":
         from .multigrid import Hierarchy
 
-        H = Hierarchy(A, pos, spacing)
+        H = Hierarchy(A, pos, spacing, diagonal=diag_pos if partitioned else None)
         it, res = H.pcg(A, b, x, rtol, maxiter)
         return x, int(it), float(res)
     if preconditioner == "amg":

@@ -177,7 +177,7 @@ class MPSSimulation(ParticleSimulation):
         x, it, res = self._without_breakdown(solve_spd, "pressure solve", A,
                                              diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
                                              self.preconditioner_for(diag_add, coef, m), pos=pos[unknown_mask],
-                                             spacing=self.l0)
+                                             spacing=self.l0, partitioned=True)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(
