@@ -373,12 +373,12 @@ def test_domain_split_separates_and_the_split_sweeps_solve(dam_break_sizes, f, m
 
 
 def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
-    """preconditioner "auto": Jacobi (MIC from AUTO_JACOBI_BELOW unknowns) when eq 41's
+    """preconditioner "auto": Jacobi (at any size) when eq 41's
     compressibility term is a sizable part of the diagonal (the default's state form: the
     condition number is bounded independently of N), else ppe.solve_spd's size rule (the nearly
     incompressible matrix); the first step's solve Jacobi below multigrid's size."""
     from mpsflow.mps.ppe import AUTO_MULTIGRID_FROM
-    from mpsflow.mps.solver import AUTO_JACOBI_BELOW, AUTO_JACOBI_DIAGONAL, AUTO_MIC_DIAGONAL
+    from mpsflow.mps.solver import AUTO_JACOBI_DIAGONAL, AUTO_MIC_DIAGONAL
 
     for extra, want in (([], "jacobi"), (HARD, "auto")):
         sim = make_simulation(mpsflow.load_case("dam_break_2d", ["particles.spacing=0.01"] + extra))
@@ -392,7 +392,7 @@ def test_auto_takes_jacobi_or_mic_for_the_equation_of_state_matrix():
         assert (frac >= AUTO_MIC_DIAGONAL) == (want == "jacobi"), frac
         assert frac >= AUTO_JACOBI_DIAGONAL or want != "jacobi", frac
         assert sim.preconditioner_for(diag_add, coef, 5_000) == want
-        assert sim.preconditioner_for(diag_add, coef, AUTO_JACOBI_BELOW) == ("mic" if want == "jacobi" else want)
+        assert sim.preconditioner_for(diag_add, coef, 2_000_000) == want
         if want == "jacobi":  # between AUTO_MIC_DIAGONAL and AUTO_JACOBI_DIAGONAL: MIC
             lattice = coef * sim.n0_l
             assert sim.preconditioner_for(0.5 * (AUTO_MIC_DIAGONAL + AUTO_JACOBI_DIAGONAL) * lattice, coef, 5_000) == "mic"

@@ -200,9 +200,8 @@ class MPSSimulation(ParticleSimulation):
         the compressibility term alpha rho0 is at least AUTO_MIC_DIAGONAL of a lattice row's
         Laplacian diagonal (coef n0 = tau^2 2d / lambda), such a matrix's condition number is
         bounded independently of N (below 1 + 2 / that fraction), so no preconditioner's
-        iterations grow with N. Where the fraction is AUTO_JACOBI_DIAGONAL or more (and below
-        AUTO_JACOBI_BELOW unknowns) "jacobi" (no set-up, three parallel passes an iteration) is
-        the faster, otherwise "mic". The first step's solve below multigrid's size (the state form's
+        iterations grow with N. Where the fraction is AUTO_JACOBI_DIAGONAL or more "jacobi" (no
+        set-up, three parallel passes an iteration) is the faster at any size, otherwise "mic". The first step's solve below multigrid's size (the state form's
         incompressible start, alpha = 0, a solve made once) is "jacobi" too: MIC's compile (11 s on a
         cold cache, its only use in such a case) and set-up cost more than its fewer iterations save
         (START_JACOBI). Elsewhere "auto" (ppe.solve_spd: multigrid from AUTO_MULTIGRID_FROM unknowns
@@ -210,8 +209,7 @@ class MPSSimulation(ParticleSimulation):
         pc = self.case.solver.preconditioner
         lattice_diagonal = coef * self.n0_l
         if pc == "auto" and diag_add >= AUTO_MIC_DIAGONAL * lattice_diagonal:
-            return "jacobi" if diag_add >= AUTO_JACOBI_DIAGONAL * lattice_diagonal and m < AUTO_JACOBI_BELOW \
-                else "mic"
+            return "jacobi" if diag_add >= AUTO_JACOBI_DIAGONAL * lattice_diagonal else "mic"
         if pc == "auto" and START_JACOBI and self.step_count == 0 and m < AUTO_MULTIGRID_FROM.get(self.dim, 8_000):
             return "jacobi"
         return pc
@@ -674,16 +672,21 @@ class MPSSimulation(ParticleSimulation):
 # particles, the default's state form, fraction ~0.4, two threads): MIC 37 ms a solve (10-13
 # iterations), multigrid 90 ms; the absorbing form's 0.45e-9 1/Pa gives a fraction of ~1e-4
 AUTO_MIC_DIAGONAL = 0.01
-# ... and Jacobi from this fraction on, below AUTO_JACOBI_BELOW unknowns. Measured (thirteenth
+# ... and Jacobi from this fraction on, at any size. Measured (thirteenth
 # session, two threads, each step's system solved both ways, dam_break_2d): at 5.5 k unknowns the
 # fraction is 3.6% over the first 20 steps (Jacobi 42-47 iterations, MIC 12-14: 0.90-0.99x MIC's
 # time), 7-33% up to step 800 (17-35 against 7-11: 0.44-0.82x), 50-63% after the impact (12-13
 # against 6: 0.37-0.48x); at 21 k unknowns 1.1-1.9% over the first 15 steps (65-83 against
 # 18-21: 0.93-1.33x, so MIC there), 5-16% up to step 270 (23-39 against 9-12: 0.64-0.93x);
 # dam_break_3d, 33 k unknowns, one thread: 19 against 7, 0.51-0.56x. MIC's ordering and set-up
-# cost more than its fewer iterations save. Not measured beyond 33 k unknowns: MIC from 100 k on
+# cost more than its fewer iterations save. Sixteenth session (two threads, one system solved
+# three ways, three times): dam_break_3d at l0 x 0.565 (100 k fluid), 145 k unknowns, fraction
+# 8.9% at step 4: Jacobi 25 iterations 226-248 ms, MIC 9 in 489-511 ms (its set-up ~220 ms),
+# multigrid 8 in 768-801 ms; dam_break_2d at l0 / 4, 82 k unknowns, fraction 14% at step 400:
+# Jacobi 24 iterations 43-67 ms, MIC 9 in 92-103 ms, multigrid 8 in 127-133 ms. Jacobi's and MIC's
+# iterations are both bounded by the fraction, not N, so the size limit of 100 k unknowns that
+# gave such systems to MIC (unmeasured there) is gone
 AUTO_JACOBI_DIAGONAL = 0.03
-AUTO_JACOBI_BELOW = 100_000
 # The first step's solve by Jacobi (preconditioner_for). Measured (fourteenth session, two threads,
 # the first step's system solved both ways, twice): dam_break_2d, 5.5 k unknowns, alpha = 0: Jacobi
 # 175 iterations 102 ms, MIC 40 iterations 90-123 ms; dam_break_3d, 33 k: Jacobi 74, 606-673 ms,
