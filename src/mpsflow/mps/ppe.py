@@ -27,10 +27,13 @@ from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_col
 @nb.njit(cache=True, parallel=PARALLEL)
 def _row_counts(pos, ptr, end, idx, re, unknown, period):
     """Entries of each unknown's row (its neighbours within re that are unknowns, and the
-    diagonal) and how many of them lie left of the diagonal (smaller unknown number)."""
+    diagonal) and how many of them lie left of the diagonal (smaller unknown number). Branch-free
+    over the candidates (every distance taken, the tests added as 0 or 1): whether a candidate is
+    an unknown within re is a coin toss the branch predictor lost, 3D 100 k 94 -> 60 ms."""
     n, dim = pos.shape
     cnt = np.zeros(n, np.int64)
     low = np.zeros(n, np.int64)
+    re2 = re * re
     for i in nb.prange(n):
         u = unknown[i]
         if u < 0:
@@ -40,12 +43,10 @@ def _row_counts(pos, ptr, end, idx, re, unknown, period):
         for q in range(ptr[i], end[i]):
             j = idx[q]
             uj = unknown[j]
-            if uj < 0:
-                continue
             r2 = distance2(pos, i, j, period)
-            if 0.0 < r2 < re * re:  # as _fill: w(0) = 0, a coincident pair has no entry
-                c += 1
-                lo += uj < u
+            keep = (uj >= 0) & (r2 > 0.0) & (r2 < re2)  # as _fill: w(0) = 0, a coincident pair has no entry
+            c += keep
+            lo += keep & (uj < u)
         cnt[i] = c
         low[i] = lo
     return cnt, low
