@@ -171,12 +171,13 @@ def _greedy_aggregate(indptr, indices, data, theta):
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _galerkin_counts(indptr, indices, agg, members, start, cnt, low):
+def _galerkin_counts(indptr, indices, agg, members, start, cnt, low, marks):
     """Entries of each coarse row I of P^T A P (``cnt``) and how many lie left of its diagonal
-    (``low``), the coarse rows in SETUP_BLOCKS fixed blocks side by side."""
+    (``low``), the coarse rows in SETUP_BLOCKS fixed blocks side by side, each with its row of
+    ``marks`` (SETUP_BLOCKS x nc, -1)."""
     nc = cnt.shape[0]
     for blk in nb.prange(SETUP_BLOCKS):
-        mark = np.full(nc, -1, np.int64)
+        mark = marks[blk]
         for c in range((nc * blk) // SETUP_BLOCKS, (nc * (blk + 1)) // SETUP_BLOCKS):
             k = 0
             nl = 0
@@ -193,13 +194,13 @@ def _galerkin_counts(indptr, indices, agg, members, start, cnt, low):
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _galerkin_fill(indptr, indices, data, agg, members, start, cptr, cidx, cval):
+def _galerkin_fill(indptr, indices, data, agg, members, start, cptr, cidx, cval, marks):
     """The coarse rows of P^T A P at ``cptr`` (from ``_galerkin_counts``), each row's columns in the
     order they are first met, each entry summed in the fine entries' order; the coarse rows in
-    SETUP_BLOCKS fixed blocks side by side."""
+    SETUP_BLOCKS fixed blocks side by side, each with its row of ``marks`` (-1)."""
     nc = cptr.shape[0] - 1
     for blk in nb.prange(SETUP_BLOCKS):
-        mark = np.full(nc, -1, np.int64)  # J's entry position in the row being filled
+        mark = marks[blk]  # J's entry position in the row being filled
         for c in range((nc * blk) // SETUP_BLOCKS, (nc * (blk + 1)) // SETUP_BLOCKS):
             row0 = cptr[c]
             k = row0
@@ -225,14 +226,20 @@ def _galerkin(indptr, indices, data, agg, nc):
     bytes a particle)."""
     members, start = bin_by_cell(agg, nc)  # members of each aggregate (the neighbour search's counting sort)
     members, start = unsigned(members), unsigned(start)
-    cnt = np.empty(nc, np.int64)
-    low = np.empty(nc, np.int64)
-    _galerkin_counts(indptr, indices, agg, members, start, cnt, low)
+    # int32 marks and counts (the set-up's transients at 2D 1.3 M are on the peak's edge)
+    marks = np.full((SETUP_BLOCKS, nc), -1, np.int32)
+    low = np.empty(nc, np.int32)
     cptr = np.zeros(nc + 1, np.int64)
-    np.cumsum(cnt, out=cptr[1:])
-    cidx = np.empty(int(cptr[-1]), np.int32)
-    cval = np.empty(int(cptr[-1]))
-    _galerkin_fill(indptr, indices, data, agg, members, start, cptr, cidx, cval)
+    _galerkin_counts(indptr, indices, agg, members, start, cptr[1:], low, marks)
+    np.cumsum(cptr[1:], out=cptr[1:])
+    nnz = int(cptr[-1])
+    if nnz < 2**31 - 1:
+        marks.fill(-1)
+    else:  # the marks hold entry positions
+        marks = np.full((SETUP_BLOCKS, nc), -1, np.int64)
+    cidx = np.empty(nnz, np.int32)
+    cval = np.empty(nnz)
+    _galerkin_fill(indptr, indices, data, agg, members, start, cptr, cidx, cval, marks)
     return cptr, cidx, cval, low
 
 

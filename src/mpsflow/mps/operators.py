@@ -795,6 +795,8 @@ def _chunk_rows(nr, c):
 
 @nb.njit(cache=True, parallel=PARALLEL)
 def _sum_chunks(buf):
+    """The column sums of ``buf``'s SCATTER_CHUNKS rows, each row summed in chunk order; ``buf`` is
+    left zero (see ``scatter_buffer``)."""
     m = buf.shape[1]
     out = np.empty(m)
     for c in nb.prange(CHUNKS):
@@ -803,6 +805,7 @@ def _sum_chunks(buf):
             s = 0.0
             for t in range(SCATTER_CHUNKS):
                 s += buf[t, j]
+                buf[t, j] = 0.0
             out[j] = s
     return out
 
@@ -810,20 +813,21 @@ def _sum_chunks(buf):
 def scatter_buffer(m):
     """The block products' workspace, one row of m per row chunk (SCATTER_CHUNKS), made by numpy
     (huge pages) and reused over a solve's iterations: made inside each product it was a fresh
-    42 MB mmap per CG iteration at 1.3 M particles (306 k page faults a step, 0.7 s)."""
-    return np.empty((SCATTER_CHUNKS, m))
+    42 MB mmap per CG iteration at 1.3 M particles (306 k page faults a step, 0.7 s). It is made
+    zero and each product leaves it zero: the pass that sums the chunks' rows clears them as it
+    reads them, so no product clears it first (one write pass over SCATTER_CHUNKS x m fewer)."""
+    return np.zeros((SCATTER_CHUNKS, m))
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
 def _scatter_columns(col, val, start, stop, y, squares, buf):
     """sum over the entries k of each column c (row r) of val[k, :] . y[r, :], or of |val[k, :]|^2
     with ``squares``: a scatter of each row chunk into a row of ``buf`` of its own
-    (SCATTER_CHUNKS x m, overwritten)."""
+    (SCATTER_CHUNKS x m, zero on entry and left zero: a ``scatter_buffer``)."""
     nr = stop.shape[0]
     dim = val.shape[1]
     for t in nb.prange(SCATTER_CHUNKS):
         bt = buf[t]
-        bt[:] = 0.0
         lo, hi = _chunk_rows(nr, t)
         for r in range(lo, hi):
             if dim == 2:  # written out (the same operations in the same order)
@@ -863,7 +867,7 @@ def _scatter_columns(col, val, start, stop, y, squares, buf):
 
 def blocks_apply_transpose(col, val, start, stop, y, buf):
     """G^T y for the block matrix G of ``gradient_matrix_blocks`` (no column lists), its m columns
-    those of ``buf``, a ``scatter_buffer(m)`` (overwritten)."""
+    those of ``buf``, a ``scatter_buffer(m)`` (zero, left zero)."""
     return _scatter_columns(col, val, start, stop, y, False, buf)
 
 
@@ -900,16 +904,14 @@ def _normal_rows(col, val, start, stop, x, lo, hi, bt):
 def blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out):
     """out = G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
     (G x)_r is formed and scattered back through the same entries at once, each of the
-    SCATTER_CHUNKS row chunks into its row of ``buf`` (a ``scatter_buffer(m)``, overwritten), the
+    SCATTER_CHUNKS row chunks into its row of ``buf`` (a ``scatter_buffer(m)``: zero, left zero), the
     rows summed in chunk order (the same answer on any thread count). Returns p . out with
     p = x, the CG's curvature, summed over fixed blocks in block order."""
     nr = stop.shape[0]
     m = x.shape[0]
     for t in nb.prange(SCATTER_CHUNKS):
-        bt = buf[t]
-        bt[:] = 0.0
         lo, hi = _chunk_rows(nr, t)
-        _normal_rows(col, val, start, stop, x, lo, hi, bt)
+        _normal_rows(col, val, start, stop, x, lo, hi, buf[t])
     part = np.zeros(CHUNKS)
     for c in nb.prange(CHUNKS):
         lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
@@ -918,6 +920,7 @@ def blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out):
             s = 0.0
             for t in range(SCATTER_CHUNKS):
                 s += buf[t, j]
+                buf[t, j] = 0.0  # left zero for the next product (see scatter_buffer)
             s += damp2 * x[j]
             out[j] = s
             acc += x[j] * s
