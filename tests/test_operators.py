@@ -96,30 +96,28 @@ def test_short_list_is_the_prefix_of_each_row_within_its_radius():
     assert 0 < (send - ptr[:-1]).sum() < 0.6 * len(idx)
 
 
-def test_renormalised_gradient_is_exact_for_linear_fields_on_disordered_particles():
-    l0 = 0.01
-    rng = np.random.default_rng(3)
-    pos = lattice(2, 13, l0) + 0.15 * l0 * rng.standard_normal((169, 2))
-    re = 2.1 * l0
-    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.0)
-    nl.build(pos)
-    n0, _ = op.lattice_constants(2, re, l0)
-    a = np.array([3.0, -2.0])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_renormalised_gradient_is_exact_for_linear_fields_on_disordered_particles(dim):
+    pos, nl, re, coef = _disordered(3, dim)
+    a = np.array([3.0, -2.0, 1.5])[:dim]
     phi = pos @ a + 7.0
     every = np.ones(len(pos), bool)
-    g = op.gradient_renormalised(pos, phi, *nl.full, re, 2 / n0, every, every, np.zeros(2))
+    g = op.gradient_renormalised(pos, phi, *nl.full, re, coef, every, every, np.zeros(dim))
     assert np.abs(g - a).max() < 1e-9  # everywhere, edges and corners included
 
 
-def _disordered(seed=3):
+def _disordered(seed=3, dim=2):
+    """A disordered block of particles (13 x 13 in 2D, 7 x 7 x 7 in 3D), its neighbour list within
+    re = 2.1 l0, and eq 19's coefficient d / n0."""
     l0 = 0.01
     rng = np.random.default_rng(seed)
-    pos = lattice(2, 13, l0) + 0.15 * l0 * rng.standard_normal((169, 2))
+    side = 13 if dim == 2 else 7
+    pos = lattice(dim, side, l0) + 0.15 * l0 * rng.standard_normal((side ** dim, dim))
     re = 2.1 * l0
     nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, re, 0.0)
     nl.build(pos)
-    n0, _ = op.lattice_constants(2, re, l0)
-    return pos, nl, re, 2 / n0
+    n0, _ = op.lattice_constants(dim, re, l0)
+    return pos, nl, re, dim / n0
 
 
 def test_renormalised_divergence_is_exact_for_linear_fields_on_disordered_particles():
@@ -133,10 +131,12 @@ def test_renormalised_divergence_is_exact_for_linear_fields_on_disordered_partic
     assert np.abs(plain - np.trace(a)).max() > 0.1  # eq 19's form is not (the reason for the option)
 
 
-def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
+@pytest.mark.parametrize("dim", [2, 3])
+def test_renormalised_gradient_matrix_is_the_renormalised_gradient(dim):
     """The least-squares real pressure's matrix G P equals gradient_renormalised on its rows and the
-    plain eq 19 on the others; the columns of P = 0 (free surface) particles are left out."""
-    pos, nl, re, coef = _disordered(5)
+    plain eq 19 on the others; the columns of P = 0 (free surface) particles are left out. (2D and
+    3D: each has its own kernels, written out.)"""
+    pos, nl, re, coef = _disordered(5, dim)
     n = len(pos)
     rng = np.random.default_rng(1)
     phi = rng.standard_normal(n)
@@ -153,21 +153,21 @@ def test_renormalised_gradient_matrix_is_the_renormalised_gradient():
     ptr, end, idx = nl.full
     start = np.concatenate([[0], np.cumsum(end - ptr[:n] + 1)]).astype(np.int64)
     m = int((~surface).sum())
-    col, val = op.gradient_block_storage(int(start[-1]), 2)
+    col, val = op.gradient_block_storage(int(start[-1]), dim)
     stop = op.gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, every, renorm,
-                                     np.zeros(2), col, val)
+                                     np.zeros(dim), col, val)
     G = BlockRows(col, val, start, stop, m)
     x = phi[~surface]
     gp = G @ x
-    want = op.gradient_renormalised(pos, phi, *nl.full, re, coef, every, renorm, np.zeros(2))
-    want += op.gradient(pos, phi, *nl.full, re, coef, every, ~renorm, np.zeros(2), False)
+    want = op.gradient_renormalised(pos, phi, *nl.full, re, coef, every, renorm, np.zeros(dim))
+    want += op.gradient(pos, phi, *nl.full, re, coef, every, ~renorm, np.zeros(dim), False)
     # the entries are stored in float32 (rounding 6e-8 of each, summed over a row's ~20 entries);
     # a wrong entry or a missed neighbour is an O(1) error
     assert np.abs(gp - want).max() < 1e-6 * np.abs(want).max()
     # the transpose, the column norms and the CSR form are the same matrix
     A = G.tocsr()
     assert np.abs(A @ x - gp.ravel()).max() < 1e-12 * np.abs(gp).max()
-    y = rng.standard_normal((n, 2))
+    y = rng.standard_normal((n, dim))
     assert np.abs(G.rmatvec(y) - A.T @ y.ravel()).max() < 1e-12 * np.abs(A.T @ y.ravel()).max()
     assert np.abs(G.column_norms2() - np.asarray(A.multiply(A).sum(0)).ravel()).max() < 1e-12 * A.multiply(A).max()
     want = A.T @ (A @ x) + 0.3 * x

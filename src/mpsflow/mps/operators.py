@@ -569,13 +569,15 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
     products sum in float64), made by numpy so that they lie in huge pages (a numba array of this
     size is a fresh mmap of 4 KB pages each step: 75 k page faults at 1.3 M particles). Returns stop.
 
-    The 2D and the other dimensions' rows are separate compiled kernels, so that a case compiles only
-    its own (the two in one kernel cost 11 s of cold compile)."""
+    The 2D and 3D rows are separate compiled kernels written out in scalars, so that a case compiles
+    only its own (the two in one kernel cost 11 s of cold compile); the 3D rows written out took
+    0.65-0.8x the time of the generic loops over the axes (3D 100 k, sixteenth session), the same
+    bits."""
     start = unsigned(start)  # the entry positions k unsigned: no wraparound test on each write
     if pos.shape[1] == 2:
         return _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period,
                                           col, val)
-    return _gradient_matrix_blocks_nd(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period,
+    return _gradient_matrix_blocks_3d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period,
                                       col, val)
 
 
@@ -593,29 +595,10 @@ def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknow
     return stop
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
-def _gradient_matrix_blocks_nd(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
-    """``gradient_matrix_blocks`` in any dimension (``_gradient_block_row``)."""
-    nr = rows.shape[0]
-    dim = pos.shape[1]
-    stop = np.empty(nr, np.int64)
-    nc = chunk_count(nr)
-    for c in nb.prange(nc):
-        d = np.empty(dim)  # scratch, one per block of rows (a heap allocation per row cost ~40% of the kernel)
-        lmat = np.empty((dim, dim))
-        m = np.empty((dim, dim))
-        diag = np.empty(dim)
-        lo, hi = chunk_range(c, nr, nc)
-        for r in range(lo, hi):
-            _gradient_block_row(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src, renorm, period,
-                                col, val, d, lmat, m, diag, stop, r)
-    return stop
-
-
 @nb.njit(cache=True, inline="always")
 def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val):
-    """``_gradient_block_row`` in 2D with the moment matrix and its inverse in scalars; returns
-    the row's stop."""
+    """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, in 2D, with the moment matrix
+    and its inverse in scalars; returns the row's stop."""
     xi = pos[i, 0]
     yi = pos[i, 1]
     l00 = 1.0
@@ -678,53 +661,115 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
     return k
 
 
+@nb.njit(cache=True, parallel=PARALLEL)
+def _gradient_matrix_blocks_3d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
+    """``gradient_matrix_blocks`` in 3D, row by row (``_gradient_block_row_3d``)."""
+    nr = rows.shape[0]
+    stop = np.empty(nr, np.int64)
+    nc = chunk_count(nr)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, nr, nc)
+        for r in range(lo, hi):
+            stop[r] = _gradient_block_row_3d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
+                                             renorm[rows[r]], period, col, val)
+    return stop
+
+
 @nb.njit(cache=True, inline="always")
-def _gradient_block_row(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val, d, lmat, m, diag,
-                        stop, r):
-    """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, with the scratch d, lmat,
-    m and diag; writes stop[r]."""
-    dim = pos.shape[1]
-    lmat[:, :] = 0.0
-    for a in range(dim):
-        lmat[a, a] = 1.0
-    if renorm[i]:
-        m[:, :] = 0.0
+def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val):
+    """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, in 3D, with the moment matrix
+    and its inverse in scalars (the operations of ``add_moment`` and ``inverse_small`` in their
+    order); returns the row's stop."""
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    l00 = 1.0
+    l01 = 0.0
+    l02 = 0.0
+    l10 = 0.0
+    l11 = 1.0
+    l12 = 0.0
+    l20 = 0.0
+    l21 = 0.0
+    l22 = 1.0
+    if renorm:
+        m00 = 0.0
+        m01 = 0.0
+        m02 = 0.0
+        m10 = 0.0
+        m11 = 0.0
+        m12 = 0.0
+        m20 = 0.0
+        m21 = 0.0
+        m22 = 0.0
         for q in range(ptr[i], end[i]):
             j = idx[q]
             if not src[j]:
                 continue
-            r2 = separation(pos, i, j, period, d)
+            dx = min_image(pos[j, 0] - xi, period[0])
+            dy = min_image(pos[j, 1] - yi, period[1])
+            dz = min_image(pos[j, 2] - zi, period[2])
+            r2 = dx * dx + dy * dy + dz * dz
             w = weight(np.sqrt(r2), re)
             if w == 0.0:
                 continue
-            add_moment(m, d, w, r2, coef)
-        inverse_small(m, 1e-3, lmat)  # lmat stays I where m is near singular
-    diag[:] = 0.0
+            m00 += coef * w * dx * dx / r2
+            m01 += coef * w * dx * dy / r2
+            m02 += coef * w * dx * dz / r2
+            m10 += coef * w * dy * dx / r2
+            m11 += coef * w * dy * dy / r2
+            m12 += coef * w * dy * dz / r2
+            m20 += coef * w * dz * dx / r2
+            m21 += coef * w * dz * dy / r2
+            m22 += coef * w * dz * dz / r2
+        c00 = m11 * m22 - m12 * m21
+        c01 = m12 * m20 - m10 * m22
+        c02 = m10 * m21 - m11 * m20
+        det = m00 * c00 + m01 * c01 + m02 * c02
+        if det > 1e-3:  # as inverse_small: the identity where the moment matrix is near singular
+            l00 = c00 / det
+            l10 = c01 / det
+            l20 = c02 / det
+            l01 = (m02 * m21 - m01 * m22) / det
+            l11 = (m00 * m22 - m02 * m20) / det
+            l21 = (m01 * m20 - m00 * m21) / det
+            l02 = (m01 * m12 - m02 * m11) / det
+            l12 = (m02 * m10 - m00 * m12) / det
+            l22 = (m00 * m11 - m01 * m10) / det
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
     for q in range(ptr[i], end[i]):
         j = idx[q]
         if not src[j]:
             continue
-        r2 = separation(pos, i, j, period, d)
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        dz = min_image(pos[j, 2] - zi, period[2])
+        r2 = dx * dx + dy * dy + dz * dz
         w = weight(np.sqrt(r2), re)
         if w == 0.0:
             continue
         f = coef * w / r2
-        for a in range(dim):
-            e = 0.0
-            for b in range(dim):
-                e += lmat[a, b] * d[b]
-            diag[a] -= f * e
-            if unknown[j] >= 0:
-                val[k, a] = f * e
+        e0 = l00 * dx + l01 * dy + l02 * dz
+        e1 = l10 * dx + l11 * dy + l12 * dz
+        e2 = l20 * dx + l21 * dy + l22 * dz
+        g0 -= f * e0
+        g1 -= f * e1
+        g2 -= f * e2
         if unknown[j] >= 0:
+            val[k, 0] = f * e0
+            val[k, 1] = f * e1
+            val[k, 2] = f * e2
             col[k] = unknown[j]
             k += ONE
     if unknown[i] >= 0:
         col[k] = unknown[i]
-        for a in range(dim):
-            val[k, a] = diag[a]
+        val[k, 0] = g0
+        val[k, 1] = g1
+        val[k, 2] = g2
         k += ONE
-    stop[r] = k
+    return k
 
 
 @nb.njit(cache=True)
@@ -1079,8 +1124,8 @@ def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     ISPH by Lind et al. 2012). Exact for linear fields on any arrangement. Where the moment matrix
     is near singular (det < 1e-3 of its lattice value, e.g. an isolated particle) L_i = I (eq 19).
 
-    2D and the other dimensions are separate compiled kernels (a case compiles only its own)."""
-    kernel = _gradient_renormalised_2d if pos.shape[1] == 2 else _gradient_renormalised_nd
+    2D and 3D are separate compiled kernels (a case compiles only its own)."""
+    kernel = _gradient_renormalised_2d if pos.shape[1] == 2 else _gradient_renormalised_3d
     return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
 
 
@@ -1099,44 +1144,85 @@ def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, perio
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _gradient_renormalised_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
-    """``gradient_renormalised`` in any dimension."""
-    n, dim = pos.shape
-    out = np.zeros((n, dim))
+def _gradient_renormalised_3d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
+    """``gradient_renormalised`` in 3D (``_gradient_renormalised_row_3d`` row by row)."""
+    n = pos.shape[0]
+    out = np.zeros((n, 3))
     nc = chunk_count(n)
     for c in nb.prange(nc):
-        d = np.empty(dim)
-        g = np.empty(dim)
-        m = np.empty((dim, dim))
-        L = np.empty((dim, dim))
         lo, hi = chunk_range(c, n, nc)
         for i in range(np.uint64(lo), np.uint64(hi)):
-            if not dst[i]:
-                continue
-            g[:] = 0.0
-            m[:, :] = 0.0
-            for q in range(ptr[i], end[i]):
-                j = idx[q]
-                if not src[j]:
-                    continue
-                r2 = separation(pos, i, j, period, d)
-                w = weight_r2(r2, re)
-                if w == 0.0:
-                    continue
-                f = (phi[j] - phi[i]) * w / r2
-                for a in range(dim):
-                    g[a] += f * d[a]
-                add_moment(m, d, w, r2, coef)
-            if inverse_small(m, 1e-3, L):
-                for a in range(dim):
-                    s = 0.0
-                    for b in range(dim):
-                        s += L[a, b] * g[b]
-                    out[i, a] = coef * s
-            else:
-                for a in range(dim):
-                    out[i, a] = coef * g[a]
+            if dst[i]:
+                _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period, i, out)
     return out
+
+
+@nb.njit(cache=True, inline="always")
+def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period, i, out):
+    """Row i of ``gradient_renormalised`` in 3D, its sums, the moment matrix and its inverse held in
+    scalars (``add_moment``'s and ``inverse_small``'s operations in their order). Written out it
+    took 0.6-0.8x the time of loops over the axes with scratch arrays (3D 100 k, sixteenth
+    session), the same bits."""
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    m00 = 0.0
+    m01 = 0.0
+    m02 = 0.0
+    m10 = 0.0
+    m11 = 0.0
+    m12 = 0.0
+    m20 = 0.0
+    m21 = 0.0
+    m22 = 0.0
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        dz = min_image(pos[j, 2] - zi, period[2])
+        r2 = dx * dx + dy * dy + dz * dz
+        w = weight_r2(r2, re)
+        if w == 0.0:
+            continue
+        f = (phi[j] - phi[i]) * w / r2
+        g0 += f * dx
+        g1 += f * dy
+        g2 += f * dz
+        m00 += coef * w * dx * dx / r2
+        m01 += coef * w * dx * dy / r2
+        m02 += coef * w * dx * dz / r2
+        m10 += coef * w * dy * dx / r2
+        m11 += coef * w * dy * dy / r2
+        m12 += coef * w * dy * dz / r2
+        m20 += coef * w * dz * dx / r2
+        m21 += coef * w * dz * dy / r2
+        m22 += coef * w * dz * dz / r2
+    c00 = m11 * m22 - m12 * m21
+    c01 = m12 * m20 - m10 * m22
+    c02 = m10 * m21 - m11 * m20
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    if det > 1e-3:  # inverse_small's test
+        l00 = c00 / det
+        l10 = c01 / det
+        l20 = c02 / det
+        l01 = (m02 * m21 - m01 * m22) / det
+        l11 = (m00 * m22 - m02 * m20) / det
+        l21 = (m01 * m20 - m00 * m21) / det
+        l02 = (m01 * m12 - m02 * m11) / det
+        l12 = (m02 * m10 - m00 * m12) / det
+        l22 = (m00 * m11 - m01 * m10) / det
+        out[i, 0] = coef * (l00 * g0 + l01 * g1 + l02 * g2)
+        out[i, 1] = coef * (l10 * g0 + l11 * g1 + l12 * g2)
+        out[i, 2] = coef * (l20 * g0 + l21 * g1 + l22 * g2)
+    else:
+        out[i, 0] = coef * g0
+        out[i, 1] = coef * g1
+        out[i, 2] = coef * g2
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
