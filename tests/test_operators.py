@@ -230,10 +230,11 @@ def test_block_products_and_damped_cg_match_the_dense_matrix(dim):
                                                 y0)
         assert 0 < it < 10 * m
         assert np.linalg.norm(x - want) < 1e-9 * np.linalg.norm(want)
-    # moved together in place (compact_block_rows): the same matrix, its rows back to back
+    # moved together (compacted_block_rows): the same matrix, its rows back to back
     before = G.normal_apply(x, 0.3)
-    op.compact_block_rows(col, val, start, stop)
+    col, val, start, stop = op.compacted_block_rows(col, val, start, stop)
     assert start[0] == 0 and np.array_equal(start[1:], stop) and stop[-1] == lens.sum()
+    assert len(col) == len(val) == lens.sum()
     assert np.array_equal(BlockRows(col, val, start, stop, m).normal_apply(x, 0.3), before)
     assert np.array_equal(BlockRows(col, val, start, stop, m).tocsr().toarray(), A)
 

@@ -772,29 +772,36 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
     return k
 
 
-@nb.njit(cache=True)
-def compact_block_rows(col, val, start, stop):
-    """Move the rows of ``gradient_matrix_blocks`` together, in place: row r's entries to
-    start[r] = the sum of the rows' lengths before it, stop[r] its new end, start[-1] the total.
-    Each row was written into room for its whole short neighbour list (2.6x its entries in 3D,
-    1.6x in 2D); contiguous, the CG's products stream through 2.5x fewer cache lines (3D dam
-    break, 545 k entries: 0.41x the time of G^T G x; 2D: no change). Serial: a row never moves
-    up (its new start is at most its old one), so copying forward, row by row, is safe."""
+def compacted_block_rows(col, val, start, stop):
+    """The rows of ``gradient_matrix_blocks`` moved together into new arrays: (col, val, start, stop)
+    with row r at start[r] = the sum of the rows' lengths before it, stop[r] its end. Each row was
+    written into room for its whole short neighbour list (2.6x its entries in 3D, 1.6x in 2D);
+    contiguous, the CG's products stream through 2.5x fewer cache lines (3D dam break, 545 k
+    entries: 0.41x the time of G^T G x; 2D: no change). The copy runs in parallel, row blocks
+    into their places (an in-place move must run serially, row by row: 30 ms a step at 3D 100 k),
+    and the room the rows had is freed with the old arrays."""
+    lens = stop - start[:-1]
+    new_start = np.zeros(stop.shape[0] + 1, np.int64)
+    np.cumsum(lens, out=new_start[1:])
+    new_col, new_val = gradient_block_storage(int(new_start[-1]), val.shape[1])
+    _copy_block_rows(col, val, unsigned(start), unsigned(stop), unsigned(new_start), new_col, new_val)
+    return new_col, new_val, new_start, new_start[1:].copy()
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _copy_block_rows(col, val, start, stop, new_start, new_col, new_val):
+    """Row r's entries start[r]:stop[r] to new_start[r]:new_start[r + 1], the rows in parallel."""
     nr = stop.shape[0]
     dim = val.shape[1]
-    k = 0
-    for r in range(nr):
-        s0 = start[r]
-        n = stop[r] - s0
-        start[r] = k
-        if k != s0:
-            for q in range(n):
-                col[k + q] = col[s0 + q]
+    for c in nb.prange(CHUNKS):
+        lo, hi = (nr * c) // CHUNKS, (nr * (c + 1)) // CHUNKS
+        for r in range(np.uint64(lo), np.uint64(hi)):
+            k = new_start[r]
+            for q in range(start[r], stop[r]):
+                new_col[k] = col[q]
                 for a in range(dim):
-                    val[k + q, a] = val[s0 + q, a]
-        k += n
-        stop[r] = k
-    start[nr] = k
+                    new_val[k, a] = val[q, a]
+                k += ONE
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
