@@ -738,6 +738,15 @@ def _product_rows(indptr, indices, data, p, q):
             q[i] = s
 
 
+@nb.njit(cache=True, inline="always")
+def _sum_parts(part):
+    """The CHUNKS partial sums of a blocked pass, added in block order."""
+    total = 0.0
+    for c in range(CHUNKS):
+        total += part[c]
+    return total
+
+
 @nb.njit(cache=True, parallel=PARALLEL)
 def _dot_blocks(a, b, part):
     """a . b summed over CHUNKS fixed blocks (``part``: CHUNKS scratch), the blocks in order: the same
@@ -749,10 +758,19 @@ def _dot_blocks(a, b, part):
         for i in range(np.uint64(lo), np.uint64(hi)):
             acc += a[i] * b[i]
         part[c] = acc
-    total = 0.0
-    for c in range(CHUNKS):
-        total += part[c]
-    return total
+    return _sum_parts(part)
+
+
+@nb.njit(cache=True, inline="always")
+def _dot_in_order(a, b, part, blocked):
+    """a . b in a fixed order: over CHUNKS fixed blocks in parallel (``_dot_blocks``) where
+    ``blocked``, else serially in index order (the serial path's bits)."""
+    if blocked:
+        return _dot_blocks(a, b, part)
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * b[i]
+    return s
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
@@ -768,10 +786,7 @@ def _step_blocks(x, r, p, q, alpha, part):
             r[i] = ri
             acc += ri * ri
         part[c] = acc
-    total = 0.0
-    for c in range(CHUNKS):
-        total += part[c]
-    return total
+    return _sum_parts(part)
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
@@ -817,35 +832,20 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
     it = 0
     while True:
         _residual_rows(indptr, indices, data, b, x, r)
-        if par:
-            rr = _dot_blocks(r, r, part)
-        else:
-            rr = 0.0
-            for i in range(m):
-                rr += r[i] * r[i]
+        rr = _dot_in_order(r, r, part, par)
         res = np.sqrt(rr) / bnorm
         if res <= rtol or it >= maxiter:
             return it, res
         _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, block_from, wb, wx, wt,
                q)
-        if par:
-            _copy_rows(p, z)
-            rz = _dot_blocks(r, z, part)
-        else:
-            rz = 0.0
-            for i in range(m):
-                p[i] = z[i]
-                rz += r[i] * z[i]
+        _copy_rows(p, z)
+        rz = _dot_in_order(r, z, part, par)
         while it < maxiter:
             _product_rows(indptr, indices, data, p, q)
+            alpha = rz / _dot_in_order(p, q, part, par)
             if par:
-                alpha = rz / _dot_blocks(p, q, part)
                 rr = _step_blocks(x, r, p, q, alpha, part)
             else:
-                pq = 0.0
-                for i in range(m):
-                    pq += p[i] * q[i]
-                alpha = rz / pq
                 rr = 0.0
                 for i in range(m):
                     x[i] += alpha * p[i]
@@ -857,12 +857,7 @@ def pcg_mg(indptr, indices, data, ro, ptr, mid, idx0, val0, idxc, valc, dinv, ag
                 break
             _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega, gamma, block_from, wb, wx,
                    wt, q)
-            if par:
-                rz_new = _dot_blocks(r, z, part)
-            else:
-                rz_new = 0.0
-                for i in range(m):
-                    rz_new += r[i] * z[i]
+            rz_new = _dot_in_order(r, z, part, par)
             beta = rz_new / rz
             rz = rz_new
             if par:
