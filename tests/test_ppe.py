@@ -286,6 +286,20 @@ def test_multigrid_hierarchy_is_galerkin_and_preconditioner_spd(with_positions, 
     assert ev_pa[0] > 0 and ev_pa[-1] / ev_pa[0] < 10
 
 
+def test_multigrid_takes_the_assembled_rows_from_their_diagonal_positions():
+    """solve_spd(partitioned=True): the hierarchy takes eq 41's assembled rows ([j < i, i, j > i])
+    from diag_pos without checking them, and is the same as the one that checks them."""
+    A, dp, pos, l0 = _small_system()
+    checked, given = mg.Hierarchy(A, pos, l0, coarse_size=40), mg.Hierarchy(A, pos, l0, coarse_size=40, diagonal=dp)
+    assert given.idx0 is A.indices  # no copy of the finest level
+    for name in ("ptr", "mid", "dinv", "idx", "val", "agg"):
+        assert np.array_equal(getattr(checked, name), getattr(given, name)), name
+    b = np.random.default_rng(2).standard_normal(A.shape[0])
+    x, it, res = ppe.solve_spd(A, dp, b, np.zeros_like(b), 1e-8, 5000, "multigrid", pos=pos, spacing=l0,
+                               partitioned=True)
+    assert res <= 1e-8 and np.linalg.norm(b - A @ x) <= 1.01e-8 * np.linalg.norm(b)
+
+
 def test_block_sweeps_solve_eq41_in_as_few_iterations_and_the_same_bits_on_one_and_two_threads(dam_break_sizes):
     """Every level's sweeps in blocks side by side (block_sweeps_from = 0, the path of systems from
     multigrid.BLOCK_SWEEPS_FROM unknowns on): eq 41 solved to 1e-8, the direct solution, at most one

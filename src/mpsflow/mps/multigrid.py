@@ -16,10 +16,11 @@ backward after, the coarse correction scaled by 1.9 on the finest level and 1.4 
 over-correction that plain aggregation needs): a V-cycle on the finest level and a W-cycle
 (``gamma`` = 2 coarse corrections) below it, which keeps the iteration count flat in N (11-14
 from 5 k to 1.3 M unknowns) for 10-25% more than the V-cycle's cost. It is symmetric and
-positive definite, so CG stays valid. The set-up is serial (on the shared 2-core machine the
-``prange`` kernels lost against serial ones, docs/performance.md); CG's products with A and the
-finest level's restriction, whose rows are independent, run on all threads, each row summed in
-the serial order (the same answer on any thread count).
+positive definite, so CG stays valid. The aggregation is serial; the Galerkin products run in
+SETUP_BLOCKS fixed blocks of coarse rows side by side and the rows' copies in parallel, each row
+formed as the serial loop forms it. CG's products with A and the finest level's restriction,
+whose rows are independent, run on all threads, each row summed in the serial order (the same
+answer on any thread count).
 
 On levels of BLOCK_SWEEPS_FROM rows or more the Gauss-Seidel sweeps run in SWEEP_BLOCKS row blocks
 side by side (block Gauss-Seidel: each block sweeps its own rows, the other blocks' unknowns held
