@@ -785,7 +785,7 @@ def compacted_block_rows(col, val, start, stop):
     np.cumsum(lens, out=new_start[1:])
     new_col, new_val = gradient_block_storage(int(new_start[-1]), val.shape[1])
     _copy_block_rows(col, val, unsigned(start), unsigned(stop), unsigned(new_start), new_col, new_val)
-    return new_col, new_val, new_start, new_start[1:].copy()
+    return new_col, new_val, new_start, new_start[1:]  # row r ends where row r + 1 starts
 
 
 @nb.njit(cache=True, parallel=PARALLEL)

@@ -457,9 +457,10 @@ class MPSSimulation(ParticleSimulation):
         col, val = op.gradient_block_storage(int(start[-1]), pos.shape[1])
         stop = op.gradient_matrix_blocks(pos, ptr, end, idx, self.re_g, self.grad_coef, rows, start,
                                          unknown, self._carries_pressure, renorm, self.period, col, val)
-        if pos.shape[1] == 3:  # 3D rows had room for 2.6x their entries: G^T G x 0.41x the time once compacted;
-            col, val, start, stop = op.compacted_block_rows(col, val, start, stop)  # 2D 1.6x, no gain (0.99x),
-            # the pass 0.4 ms a step at 5 k
+        # 3D rows had room for 2.6x their entries: G^T G x took 0.41x the time once compacted; 2D rows
+        # 1.6x, no gain (0.99x) for a pass of 0.4 ms a step at 5 k, so 2D keeps its rows in place
+        if pos.shape[1] == 3:
+            col, val, start, stop = op.compacted_block_rows(col, val, start, stop)
         return BlockRows(col, val, start, stop, m)
 
     def correction(self, pos, p, dt, surface=None):
