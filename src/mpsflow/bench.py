@@ -8,9 +8,16 @@ size), steps the simulation a fixed number of times without output, and reports:
 * the time split of the loop: neighbour search, operators, PPE assembly, PPE solve,
   real-pressure solve, output (one VTU frame written and timed apart), other;
 * PPE iterations mean / max;
-* peak resident memory, and per particle above the interpreter's baseline;
-* the start-up: JIT compile on a cold numba cache (a fresh, empty cache folder) and the time
-  to the first step on a warm one (the default cache, after the cold run filled it).
+* peak resident memory, and per particle above two baselines: the interpreter with the package
+  imported ("B/part"), and that plus numba and scipy ("B/p lib": numba's import alone maps
+  ~110 MB of LLVM, which does not grow with N); with both 2D 320k and 1.3M, the peak's growth
+  per added particle between them, free of every fixed part;
+* the start-up: on a cold numba cache (a fresh, empty cache folder) the time to the first step
+  and the JIT compile in total over the first few steps (numba's compile events: a kernel that
+  a later step first uses compiles then), and the time to the first step on a warm cache (the
+  default cache, after the cold run filled it);
+* the JIT compile inside each row's timed loop: a row that compiled there (a path its size
+  takes first, on a cold cache) is measured again.
 
 Sizes count fluid particles: the 2D dam break as shipped (``dam_break_2d``, 5 000) and at 4x,
 16x, 64x and 256x as many (l0 halved each time, 20 k .. 1.3 M), the 3D dam break
@@ -39,6 +46,10 @@ SIZES_2D = [("2D 5k", 1.0, 200, 40), ("2D 20k", 0.5, 100, 15), ("2D 80k", 0.25, 
 # sizes count fluid particles. The 3D case ships at l0 = 0.01 m with 18 k fluid particles (75 k with
 # its wall and dummy layers); l0 factors (18/N)^(1/3) for about 30 k, 100 k and 300 k fluid particles
 SIZES_3D = [("3D 30k", 0.84, 30, 6), ("3D 100k", 0.565, 12, 0), ("3D 300k", 0.39, 5, 0)]
+# the cold start-up's run: the first step and COLD_STEPS more (every kernel of the seed's case)
+COLD_STEPS = 3
+# a row whose timed loop compiled more than this (s) is measured again on the now warm cache
+JIT_RERUN_S = 0.05
 QUIET = {"output.progress": False, "output.animation": False, "output.plot": False, "output.vtu": False}
 
 
@@ -46,23 +57,60 @@ def _rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: KiB
 
 
+def _compile_clock():
+    """A numba event listener that adds up the seconds numba spends compiling (not loading from the
+    cache): only the outermost "numba:compile" events count, since a kernel's callees compile inside
+    it. Registered for the rest of the process; ``clock.seconds`` and ``clock.count`` (the package's own
+    kernels compiled outermost; numba's overloads compile as events of their own too) read it."""
+    from numba.core import event
+
+    class CompileClock(event.Listener):
+        def __init__(self):
+            self.seconds, self.count, self._depth, self._t = 0.0, 0, 0, 0.0
+
+        def on_start(self, ev):
+            if self._depth == 0:
+                self._t = time.perf_counter()
+            self._depth += 1
+
+        def on_end(self, ev):
+            self._depth -= 1
+            if self._depth == 0:
+                self.seconds += time.perf_counter() - self._t
+                self.count += ev.data["dispatcher"].py_func.__module__.startswith("mpsflow")  # not numba's own
+
+    clock = CompileClock()
+    event.register("numba:compile", clock)
+    return clock
+
+
 def measure(case_name: str, factor: float, steps: int) -> dict:
-    """One size, in this process: build, first step (JIT or cache load), then ``steps`` timed steps."""
+    """One size, in this process: build, first step (JIT or cache load), then ``steps`` timed steps.
+    The JIT compiles of each phase are timed apart (``jit_*_s``): a path that a later step takes
+    first (the real pressure's divergence on the second step, a preconditioner the matrix picks
+    later) compiles inside the loop on a cold cache, and the caller then measures again."""
     t_start = time.perf_counter()
     from . import load_case
     from .runner import make_simulation
 
     base_mb = _rss_mb()
+    import numba  # noqa: F401  the compiled libraries' fixed footprint (numba and LLVM ~110 MB), not per particle
+    import scipy.sparse  # noqa: F401
+
+    lib_mb = _rss_mb()
+    clock = _compile_clock()
     case = load_case(case_name, QUIET)
     l0 = case.particles.spacing * factor
     case = load_case(case_name, {**QUIET, "particles.spacing": l0})
     t0 = time.perf_counter()
     sim = make_simulation(case)
     t_setup = time.perf_counter() - t0
+    jit_setup = clock.seconds
     t0 = time.perf_counter()
     sim.step(sim.stable_dt())
     sim.check()
     t_first = time.perf_counter() - t0
+    jit_first = clock.seconds - jit_setup
     for k in sim.timers:
         sim.timers[k] = 0.0
     iters0 = len(sim.stats.get("ppe_iterations", []))
@@ -72,6 +120,7 @@ def measure(case_name: str, factor: float, steps: int) -> dict:
         sim.step(sim.stable_dt())
         sim.check()
     loop = time.perf_counter() - t0
+    jit_loop = clock.seconds - jit_setup - jit_first
     split = {k: float(v) for k, v in sim.timers.items()}
     split["other"] = max(0.0, loop - sum(split.values()))
     t0 = time.perf_counter()
@@ -93,8 +142,11 @@ def measure(case_name: str, factor: float, steps: int) -> dict:
         "ppe_iterations_max": int(max(it)), "real_pressure_iterations_mean": float(sum(rp) / len(rp)) if rp else None,
         "setup_s": t_setup, "first_step_s": t_first, "loop_s": loop,
         "import_to_first_step_s": time.perf_counter() - t_start - loop - t_out,
-        "peak_rss_mb": peak, "baseline_rss_mb": base_mb,
+        "jit_setup_s": jit_setup, "jit_first_step_s": jit_first, "jit_loop_s": jit_loop,
+        "jit_compiles": clock.count,
+        "peak_rss_mb": peak, "baseline_rss_mb": base_mb, "libraries_rss_mb": lib_mb,
         "bytes_per_particle": (peak - base_mb) * 2 ** 20 / n_all,
+        "bytes_per_particle_over_libraries": (peak - lib_mb) * 2 ** 20 / n_all,
         "load_average": os.getloadavg(),
     }
 
@@ -125,7 +177,8 @@ def _fmt(r: dict) -> str:
     parts = " ".join(f"{k.replace('ppe_', '')} {100 * v / tot:.0f}%" for k, v in s.items())
     return (f"{r['label']:8s} {r['particles']:>8d} {r['fluid']:>8d} {r['steps']:>5d} {r['particle_steps_per_s']:>10.3g} "
             f"{r['wall_s_per_simulated_s']:>9.3g} {r['ppe_iterations_mean']:>6.1f} {r['ppe_iterations_max']:>5d} "
-            f"{r['peak_rss_mb']:>8.0f} {r['bytes_per_particle']:>7.0f}  | {parts} | load {r['load_average'][0]:.2f}")
+            f"{r['peak_rss_mb']:>8.0f} {r['bytes_per_particle']:>7.0f} {r['bytes_per_particle_over_libraries']:>7.0f}  "
+            f"| {parts} | load {r['load_average'][0]:.2f}")
 
 
 def main(argv=None) -> int:
@@ -153,25 +206,47 @@ def main(argv=None) -> int:
           f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', 'unset')}, "
           f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC")
     # start-up: a cold numba cache (empty folder) and then the warm default cache, smallest 2D size
+    # (COLD_STEPS steps: the second step compiles the mixed source's divergence, which the first
+    # step's rest start does not use; the compile total counts every kernel of the seed's case)
     with tempfile.TemporaryDirectory() as cold:
-        c = _run_child("dam_break_2d", 1.0, 1, cache_dir=cold)
+        c = _run_child("dam_break_2d", 1.0, COLD_STEPS, cache_dir=cold)
     w = _run_child("dam_break_2d", 1.0, 1)
+    jit_total = sum(c.get(k, 0.0) for k in ("jit_setup_s", "jit_first_step_s", "jit_loop_s"))
     startup = {"cold_first_step_s": c.get("process_start_to_first_step_s"), "cold_process_s": c.get("process_wall_s"),
+               "cold_jit_total_s": jit_total, "cold_jit_after_first_step_s": c.get("jit_loop_s"),
+               "cold_compiles": c.get("jit_compiles"), "cold_steps": COLD_STEPS,
                "warm_first_step_s": w.get("process_start_to_first_step_s"), "warm_process_s": w.get("process_wall_s")}
-    print(f"start-up (dam_break_2d): cold cache {startup['cold_first_step_s']:.1f} s to the first step "
-          f"(process {startup['cold_process_s']:.1f} s); warm cache {startup['warm_first_step_s']:.1f} s "
+    print(f"start-up (dam_break_2d): cold cache {startup['cold_first_step_s']:.1f} s to the first step, JIT "
+          f"compile {jit_total:.1f} s in total over {COLD_STEPS + 1} steps ({startup['cold_compiles']} compiles, "
+          f"{startup['cold_jit_after_first_step_s']:.1f} s after the first step; process "
+          f"{startup['cold_process_s']:.1f} s); warm cache {startup['warm_first_step_s']:.1f} s "
           f"(process {startup['warm_process_s']:.1f} s)")
     print(f"{'size':8s} {'all':>8s} {'fluid':>8s} {'steps':>5s} {'p-steps/s':>10s} {'wall/sim':>9s} {'ppe it':>6s} "
-          f"{'max':>5s} {'peak MB':>8s} {'B/part':>7s}  | time split")
+          f"{'max':>5s} {'peak MB':>8s} {'B/part':>7s} {'B/p lib':>7s}  | time split")
     for case_name, label, factor, steps in plan:
         r = _run_child(case_name, factor, steps)
+        if r.get("jit_loop_s", 0.0) > JIT_RERUN_S:
+            # a path first taken inside the timed loop compiled there (a cold cache for this size):
+            # the cache now holds it, so the row is measured again
+            print(f"{label}: {r['jit_loop_s']:.1f} s of JIT compile inside the timed loop; measured again", flush=True)
+            first = {k: r[k] for k in ("particle_steps_per_s", "jit_loop_s", "jit_compiles")}
+            r = _run_child(case_name, factor, steps)
+            r["first_attempt"] = first
         r["label"] = label
         r.setdefault("factor", factor)
         rows.append(r)
         print(_fmt(r), flush=True)
+    by = {r["label"]: r for r in rows if "error" not in r}
+    marginal = None
+    if "2D 320k" in by and "2D 1.3M" in by:
+        # the memory that scales with N, free of every fixed part: between the two largest 2D sizes
+        a, b = by["2D 320k"], by["2D 1.3M"]
+        marginal = (b["peak_rss_mb"] - a["peak_rss_mb"]) * 2 ** 20 / (b["particles"] - a["particles"])
+        print(f"2D peak memory per added particle, 320k -> 1.3M: {marginal:.0f} B")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps({"startup": startup, "rows": rows, "quick": a.quick,
+                               "bytes_per_added_particle_2d_320k_to_1_3m": marginal,
                                "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}, indent=1))
     tmp.replace(out)
     print(f"-> {out}")
