@@ -42,7 +42,8 @@ def _both(pos, vel, grad, nl):
     h = op.dynamic_stabilization(p, v, *nl.full, DIST, every, ~every, DT, np.zeros(2), 0.3)
     out.append((p, v, h))
     p, v = pos.copy(), vel.copy()
-    h, w = op.dynamic_stabilization_affine(p, v, grad, every, *nl.full, DIST, every, ~every, DT, np.zeros(2), 0.3)
+    h, w = op.dynamic_stabilization_affine(p, v, grad, every, *nl.full, DIST, every, ~every, DT, np.zeros(2), 0.3,
+                                          1.0, False, False)
     out.append((p, v, h, w))
     return out
 
@@ -117,7 +118,7 @@ def test_power_sharpens_and_approach_only_removes_the_non_affine_approach():
         vel[1] += extra
         p, v = pos.copy(), vel.copy()
         op.dynamic_stabilization_affine(p, v, grad, every, *nl.full, DIST, every, ~every, DT, np.zeros(2), 0.3,
-                                        1.0, True)
+                                        1.0, True, False)
         gained = (v[1] - v[0] - (vel[1] - vel[0]))[0]  # the rise of the relative velocity along e_ij = x
         assert abs(gained - min(want, 0.3 * (DIST - 0.8 * L0) / DT)) < 1e-12
         assert abs((v - vel).sum(0)).max() < 1e-15
@@ -127,7 +128,7 @@ def test_power_sharpens_and_approach_only_removes_the_non_affine_approach():
     for power in (1.0, 2.0):
         v = vel.copy()
         op.dynamic_stabilization_affine(pos.copy(), v, grad, every, *nl.full, DIST, every, ~every, DT, np.zeros(2),
-                                        0.3, power)
+                                        0.3, power, False, False)
         kicks.append(np.abs(v - vel).max())
     assert 0.0 < kicks[1] < kicks[0]
 

@@ -248,7 +248,7 @@ def test_dynamic_stabilization_restores_a_close_pair_and_conserves_momentum():
     nl = NeighborList(pos.min(0) - 2.1 * l0, pos.max(0) + 2.1 * l0, 2.1 * l0, 0.0)
     nl.build(pos)
     moving = np.ones(3, bool)
-    n = op.dynamic_stabilization(pos, vel, *nl.full, 0.9 * l0, moving, ~moving, 1e-3, np.zeros(2))
+    n = op.dynamic_stabilization(pos, vel, *nl.full, 0.9 * l0, moving, ~moving, 1e-3, np.zeros(2), 1.0)
     assert n == 2
     assert abs(np.linalg.norm(pos[1] - pos[0]) - 0.9 * l0) < 1e-15
     assert np.abs(vel.sum(0)).max() < 1e-12

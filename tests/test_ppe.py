@@ -7,6 +7,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import mpsflow
+from mpsflow.jit import unsigned
 from mpsflow.mps import ppe
 from mpsflow.mps import solver as mps_solver
 from mpsflow.runner import make_simulation
@@ -145,7 +146,8 @@ def test_reach_from_anchors_is_the_union_of_the_anchored_components(seed):
     for frac in (0.0, 0.003, 0.05, 0.5):
         anchored = rng.random(m) < frac
         want = np.isin(label, label[anchored])
-        got = ppe._reach_from_anchors(A.indptr, A.indices.astype(np.int32), anchored)
+        # as anchor_floating_clusters calls it (unsigned views: one compiled specialisation)
+        got = ppe._reach_from_anchors(unsigned(A.indptr.astype(np.int32)), unsigned(A.indices.astype(np.int32)), anchored)
         assert (got == want).all(), frac
 
 
@@ -163,8 +165,9 @@ def test_floating_cluster_is_anchored_and_solvable():
     unknown[~surface] = np.arange(m)
     d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
     nb = (d2 < re * re) & ~np.eye(n, dtype=bool)
-    ptr = np.concatenate([[0], np.cumsum(nb.sum(1))]).astype(np.int64)
-    idx = np.nonzero(nb)[1].astype(np.int64)
+    # the neighbour list's types (NeighborList.full: uint64 pointers, uint32 indices)
+    ptr = unsigned(np.concatenate([[0], np.cumsum(nb.sum(1))]).astype(np.int64))
+    idx = unsigned(np.nonzero(nb)[1].astype(np.int32))
     coef = 1e-3
     A, dp, anchored = ppe.assemble_ppe(pos, ptr, ptr[1:], idx, re, unknown, surface, np.zeros(2), coef, 0.0, m)
     assert abs(A - A.T).max() == 0.0
@@ -258,8 +261,8 @@ def _small_system():
     unknown[~surface] = np.arange(m)
     d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
     nbr = (d2 < re * re) & ~np.eye(n, dtype=bool)
-    ptr = np.concatenate([[0], np.cumsum(nbr.sum(1))]).astype(np.int64)
-    idx = np.nonzero(nbr)[1].astype(np.int64)
+    ptr = unsigned(np.concatenate([[0], np.cumsum(nbr.sum(1))]).astype(np.int64))  # NeighborList.full's types
+    idx = unsigned(np.nonzero(nbr)[1].astype(np.int32))
     A, dp, _ = ppe.assemble_ppe(pos, ptr, ptr[1:], idx, re, unknown, surface, np.zeros(2), 1e-3, 1e-6, m)
     return A, dp, pos[~surface], l0
 

@@ -288,12 +288,13 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach, r2short=-1.0):
+def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach, r2short):
     """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
     caller grows it and fills again). Particles are visited in cell order; ``order``/``start``
     sort them by (cell, not full): cell c holds order[start[2c]:start[2c+2]], its ``full``
     particles first, up to start[2c+1]. Neighbours within r2short are stored as -1 - j (none
-    with the default -1: every entry is a plain index). A row i with ``full[i]`` lists every particle within
+    with r2short = -1: every entry is a plain index; no default, so that every caller compiles the same
+    specialisation). A row i with ``full[i]`` lists every particle within
     r2max, scanning each stencil row as one contiguous run of the cell-sorted positions; one
     without lists only the ``full`` ones and scans only the full part of each cell (a wall
     particle far from the fluid tests no candidate at all). ``ps`` = pos[order], the positions in
@@ -413,7 +414,7 @@ class FixedNeighborList:
         ps = pos[order]
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
-                       self.full, self.nbr, self.cnt, self.reach)
+                       self.full, self.nbr, self.cnt, self.reach, -1.0)
             most = int(self.cnt.max()) if n else 0
             if most <= self.nbr.shape[1]:
                 break

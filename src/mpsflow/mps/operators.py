@@ -1259,7 +1259,7 @@ def near_mask(pos, ptr, end, idx, re, marked, dst, period):
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0):
+def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, period, strength):
     """Dynamic stabilisation (DS, Tsuruta, Khayyer & Gotoh 2013, Comput. Fluids 82), pair-wise
     form: for each pair closer than ``dist`` the velocity change that restores the pair distance
     within one step, shared by mass, du_i = -sum_j m_j/(m_i + m_j) (dist - r_ij)/dt e_ij
@@ -1298,8 +1298,8 @@ def dynamic_stabilization(pos, vel, ptr, end, idx, dist, moving, solid, dt, peri
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, moving, solid, dt, period, strength=1.0,
-                                 power=1.0, approach=False, closing=False):
+def dynamic_stabilization_affine(pos, vel, grad, graded, ptr, end, idx, dist, moving, solid, dt, period, strength,
+                                 power, approach, closing):
     """Strain-aware (non-affine) dynamic stabilisation: ``dynamic_stabilization``'s pair kick,
     weighted by the fraction of the pair's relative velocity that the smooth flow does not explain,
 
