@@ -349,7 +349,10 @@ class Hierarchy:
         rows as they are without a pass over its entries to check them."""
         self.block_sweeps_from = int(block_sweeps_from)
         ptrs, idxs, vals, aggs, lows = [], [], [], [], [None]
-        ptr, idx, val = A.indptr, A.indices, A.data
+        # A's row pointers as int64, as the coarse levels' are (scipy keeps them int32 where they fit):
+        # every level's Galerkin product and the coarse factor then compile one specialisation, not two
+        a_ptr = np.ascontiguousarray(A.indptr, dtype=np.int64)
+        ptr, idx, val = a_ptr, A.indices, A.data
         coords = None
         if pos is not None:
             coords = _cell_coords(np.ascontiguousarray(pos, dtype=np.float64), cell * (spacing or 1.0))
@@ -389,7 +392,6 @@ class Hierarchy:
         self.mid = np.empty(nr, pdt)
         self.dinv = np.empty(nr)
         m0 = self.sizes[0]
-        a_ptr = np.ascontiguousarray(A.indptr, dtype=np.int64)
         a_idx = A.indices if A.indices.dtype == np.int32 else A.indices.astype(np.int32)
         if diagonal is not None and a_idx is A.indices:
             _rows_at_diagonal(unsigned(a_ptr), unsigned(np.ascontiguousarray(diagonal, dtype=np.int64)), A.data,
