@@ -181,17 +181,50 @@ def _fmt(r: dict) -> str:
             f"| {parts} | load {r['load_average'][0]:.2f}")
 
 
+def _median(xs):
+    xs = sorted(xs)
+    h = len(xs) // 2
+    return xs[h] if len(xs) % 2 else 0.5 * (xs[h - 1] + xs[h])
+
+
+def _median_startup(startups):
+    """The start-up figures' medians over the passes (each key over the passes that have it)."""
+    keys = {k for s in startups for k in s}
+    return {k: _median([s[k] for s in startups if s.get(k) is not None]) if any(s.get(k) is not None for s in startups)
+            else None for k in sorted(keys)}
+
+
+def _summary(rows):
+    """Per size label: the medians over its passes of the throughput, the memory figures and the
+    particle count, and the throughput's range."""
+    out = {}
+    for lab in dict.fromkeys(r["label"] for r in rows if "error" not in r):
+        rs = [r for r in rows if r.get("label") == lab and "error" not in r]
+        pss = [r["particle_steps_per_s"] for r in rs]
+        out[lab] = {"particles": rs[0]["particles"], "runs": len(rs), "particle_steps_per_s": _median(pss),
+                    "min": min(pss), "max": max(pss),
+                    **{k: _median([r[k] for r in rs]) for k in ("peak_rss_mb", "bytes_per_particle",
+                                                                 "bytes_per_particle_over_libraries", "ms_per_step")}}
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="mpsflow bench", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="the smallest sizes, few steps (under two minutes)")
     ap.add_argument("--json", default="runs/bench/bench.json", help="where to write the results")
     ap.add_argument("--only", nargs="*", default=None, help="labels to run, e.g. '2D 5k' '3D 30k'")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="passes over the sizes (each size and the start-up measured once a pass, the passes one after "
+                         "another so that a drift of the host's speed reaches every size alike); medians reported")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker:
         case_name, factor, steps = json.loads(a.worker)
         print(json.dumps(measure(case_name, factor, steps)))
         return 0
+    if a.repeat < 1:
+        print(f"mpsflow bench: --repeat = {a.repeat}: give 1 or more", file=sys.stderr)
+        return 2
     out = Path(a.json)
     if out.exists() and not out.is_file():
         print(f"mpsflow bench: --json = '{out}' is not a file", file=sys.stderr)
@@ -205,47 +238,73 @@ def main(argv=None) -> int:
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
           f"GOMP_SPINCOUNT={os.environ.get('GOMP_SPINCOUNT', 'unset')}, "
           f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC")
-    # start-up: a cold numba cache (empty folder) and then the warm default cache, smallest 2D size
-    # (COLD_STEPS steps: the second step compiles the mixed source's divergence, which the first
-    # step's rest start does not use; the compile total counts every kernel of the seed's case)
-    with tempfile.TemporaryDirectory() as cold:
-        c = _run_child("dam_break_2d", 1.0, COLD_STEPS, cache_dir=cold)
-    w = _run_child("dam_break_2d", 1.0, 1)
-    jit_total = sum(c.get(k, 0.0) for k in ("jit_setup_s", "jit_first_step_s", "jit_loop_s"))
-    startup = {"cold_first_step_s": c.get("process_start_to_first_step_s"), "cold_process_s": c.get("process_wall_s"),
-               "cold_jit_total_s": jit_total, "cold_jit_after_first_step_s": c.get("jit_loop_s"),
-               "cold_compiles": c.get("jit_compiles"), "cold_steps": COLD_STEPS,
-               "warm_first_step_s": w.get("process_start_to_first_step_s"), "warm_process_s": w.get("process_wall_s")}
-    print(f"start-up (dam_break_2d): cold cache {startup['cold_first_step_s']:.1f} s to the first step, JIT "
-          f"compile {jit_total:.1f} s in total over {COLD_STEPS + 1} steps ({startup['cold_compiles']} compiles, "
-          f"{startup['cold_jit_after_first_step_s']:.1f} s after the first step; process "
-          f"{startup['cold_process_s']:.1f} s); warm cache {startup['warm_first_step_s']:.1f} s "
-          f"(process {startup['warm_process_s']:.1f} s)")
-    print(f"{'size':8s} {'all':>8s} {'fluid':>8s} {'steps':>5s} {'p-steps/s':>10s} {'wall/sim':>9s} {'ppe it':>6s} "
-          f"{'max':>5s} {'peak MB':>8s} {'B/part':>7s} {'B/p lib':>7s}  | time split")
-    for case_name, label, factor, steps in plan:
-        r = _run_child(case_name, factor, steps)
-        if r.get("jit_loop_s", 0.0) > JIT_RERUN_S:
-            # a path first taken inside the timed loop compiled there (a cold cache for this size):
-            # the cache now holds it, so the row is measured again
-            print(f"{label}: {r['jit_loop_s']:.1f} s of JIT compile inside the timed loop; measured again", flush=True)
-            first = {k: r[k] for k in ("particle_steps_per_s", "jit_loop_s", "jit_compiles")}
+    passes = []
+    for k in range(a.repeat):
+        if a.repeat > 1:
+            print(f"pass {k + 1} of {a.repeat}", flush=True)
+        rows = []
+        # start-up: a cold numba cache (empty folder) and then the warm default cache, smallest 2D size
+        # (COLD_STEPS steps: the second step compiles the mixed source's divergence, which the first
+        # step's rest start does not use; the compile total counts every kernel of the seed's case)
+        with tempfile.TemporaryDirectory() as cold:
+            c = _run_child("dam_break_2d", 1.0, COLD_STEPS, cache_dir=cold)
+        w = _run_child("dam_break_2d", 1.0, 1)
+        jit_total = sum(c.get(k, 0.0) for k in ("jit_setup_s", "jit_first_step_s", "jit_loop_s"))
+        startup = {"cold_first_step_s": c.get("process_start_to_first_step_s"), "cold_process_s": c.get("process_wall_s"),
+                   "cold_jit_total_s": jit_total, "cold_jit_after_first_step_s": c.get("jit_loop_s"),
+                   "cold_compiles": c.get("jit_compiles"), "cold_steps": COLD_STEPS,
+                   "warm_first_step_s": w.get("process_start_to_first_step_s"), "warm_process_s": w.get("process_wall_s")}
+        print(f"start-up (dam_break_2d): cold cache {startup['cold_first_step_s']:.1f} s to the first step, JIT "
+              f"compile {jit_total:.1f} s in total over {COLD_STEPS + 1} steps ({startup['cold_compiles']} compiles, "
+              f"{startup['cold_jit_after_first_step_s']:.1f} s after the first step; process "
+              f"{startup['cold_process_s']:.1f} s); warm cache {startup['warm_first_step_s']:.1f} s "
+              f"(process {startup['warm_process_s']:.1f} s)")
+        print(f"{'size':8s} {'all':>8s} {'fluid':>8s} {'steps':>5s} {'p-steps/s':>10s} {'wall/sim':>9s} {'ppe it':>6s} "
+              f"{'max':>5s} {'peak MB':>8s} {'B/part':>7s} {'B/p lib':>7s}  | time split")
+        for case_name, label, factor, steps in plan:
             r = _run_child(case_name, factor, steps)
-            r["first_attempt"] = first
-        r["label"] = label
-        r.setdefault("factor", factor)
-        rows.append(r)
-        print(_fmt(r), flush=True)
-    by = {r["label"]: r for r in rows if "error" not in r}
+            if r.get("jit_loop_s", 0.0) > JIT_RERUN_S:
+                # a path first taken inside the timed loop compiled there (a cold cache for this size):
+                # the cache now holds it, so the row is measured again
+                print(f"{label}: {r['jit_loop_s']:.1f} s of JIT compile inside the timed loop; measured again", flush=True)
+                first = {k: r[k] for k in ("particle_steps_per_s", "jit_loop_s", "jit_compiles")}
+                r = _run_child(case_name, factor, steps)
+                r["first_attempt"] = first
+            r["label"] = label
+            r.setdefault("factor", factor)
+            rows.append(r)
+            print(_fmt(r), flush=True)
+        for r in rows:
+            r["pass"] = k
+        passes.append({"startup": startup, "rows": rows})
+    rows = [r for p in passes for r in p["rows"]]
+    startup = _median_startup([p["startup"] for p in passes])
+    summary = _summary(rows)
+    if a.repeat > 1:
+        print(f"medians over {a.repeat} passes (range):")
+        print(f"  start-up: cold cache {startup['cold_first_step_s']:.1f} s to the first step, JIT {startup['cold_jit_total_s']:.1f} s "
+              f"in total; warm cache {startup['warm_first_step_s']:.1f} s")
+        for lab, m in summary.items():
+            print(f"  {lab:8s} {m['particle_steps_per_s']:.3g} particle-steps/s ({m['min']:.3g}-{m['max']:.3g}), "
+                  f"B/part {m['bytes_per_particle']:.0f}, B/p lib {m['bytes_per_particle_over_libraries']:.0f}")
+    ratios = []
+    for p in passes:
+        by_pass = {r["label"]: r for r in p["rows"] if "error" not in r}
+        if "2D 20k" in by_pass and "2D 1.3M" in by_pass:
+            ratios.append(by_pass["2D 20k"]["particle_steps_per_s"] / by_pass["2D 1.3M"]["particle_steps_per_s"])
+    if ratios:
+        print(f"2D cost per particle-step, 1.3M against 20k (each pass's own pair): median {_median(ratios):.2f} "
+              f"({min(ratios):.2f}-{max(ratios):.2f} over {len(ratios)})")
     marginal = None
-    if "2D 320k" in by and "2D 1.3M" in by:
+    if "2D 320k" in summary and "2D 1.3M" in summary:
         # the memory that scales with N, free of every fixed part: between the two largest 2D sizes
-        a, b = by["2D 320k"], by["2D 1.3M"]
-        marginal = (b["peak_rss_mb"] - a["peak_rss_mb"]) * 2 ** 20 / (b["particles"] - a["particles"])
+        lo, hi = summary["2D 320k"], summary["2D 1.3M"]
+        marginal = (hi["peak_rss_mb"] - lo["peak_rss_mb"]) * 2 ** 20 / (hi["particles"] - lo["particles"])
         print(f"2D peak memory per added particle, 320k -> 1.3M: {marginal:.0f} B")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps({"startup": startup, "rows": rows, "quick": a.quick,
+    tmp.write_text(json.dumps({"startup": startup, "rows": rows, "summary": summary, "passes": a.repeat,
+                               "cost_ratio_1_3m_to_20k": ratios, "quick": a.quick,
                                "bytes_per_added_particle_2d_320k_to_1_3m": marginal,
                                "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}, indent=1))
     tmp.replace(out)

@@ -1,6 +1,6 @@
 """Command line: ``mpsflow cases``,
 ``mpsflow run CASE [--out DIR] [--set KEY=VALUE ...] [--force]`` / ``mpsflow run [CASE] --resume DIR``,
-``mpsflow bench [--quick]`` and ``mpsflow study pressure [--quick]``.
+``mpsflow bench [--quick] [--repeat N]`` and ``mpsflow study pressure [--quick]``.
 
 Exit codes: 0 done, 2 bad input (case, output folder, checkpoint), 3 the simulation went
 wrong, 130 / 143 stopped by SIGINT / SIGTERM (after a checkpoint). Errors are one line.
@@ -38,6 +38,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="the smallest sizes, few steps (under two minutes)")
     b.add_argument("--json", default="runs/bench/bench.json", help="where to write the results")
     b.add_argument("--only", nargs="*", default=None, help="size labels to run, e.g. '2D 5k' '3D 30k'")
+    b.add_argument("--repeat", type=int, default=1, help="passes over the sizes, medians reported (default 1)")
     st = sub.add_parser("study", help="rerun a study and write its tables and plots to docs/")
     st.add_argument("name", choices=["pressure"],
                     help="pressure: the pressure study of docs/pressure-study.md (standard MPS and each improvement)")
@@ -70,7 +71,8 @@ def main(argv=None) -> int:
             from .bench import main as bench_main
 
             return bench_main((["--quick"] if args.quick else []) + ["--json", args.json]
-                              + (["--only", *args.only] if args.only is not None else []))
+                              + (["--only", *args.only] if args.only is not None else [])
+                              + ["--repeat", str(args.repeat)])
         if args.command == "study":
             from .studies.pressure import main as study_main
 
