@@ -193,8 +193,9 @@ def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
     v = vel.copy()
     sig = sigma(WENDLAND_C2, 2, h)
     per = np.zeros(2)
+    one_run = np.array([0, nf], np.int64)
     eq.fluid_forces(S, fidx, nl.nbr, nl.cnt, WENDLAND_C2, h, sig, m, g, rho0, c0, nu, alpha, True, delta, True, per,
-                    True, 0.0, acc, v, cj, cw, cc, gw, dd, a2, v2)
+                    True, 0.0, acc, v, cj, cw, cc, gw, dd, a2, v2, one_run)
     d_ref, a_ref = _dense_rates(pos, vel, rho, p, kind, vghost, h, m, g, rho0, c0, nu, alpha, delta)
     np.testing.assert_allclose(acc[fl], a_ref, rtol=1e-9, atol=1e-9 * np.abs(a_ref).max())
     np.testing.assert_allclose(a2, (a_ref ** 2).sum(1), rtol=1e-9)
@@ -204,7 +205,7 @@ def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
     inf = np.full(2, np.inf)
     count, d2 = eq.start_step(S, fidx, cj, cw, cc, gw, dd, x, vel.copy(), acc, r, drho, inv, pp, 0.0, 0.0, rho0, b,
                               7.0, fl, -inf, inf, np.ones(2, np.bool_), np.zeros((0, 2)), np.zeros((0, 2)), 0.5,
-                              pos.copy(), per, np.zeros(nf))
+                              pos.copy(), per, np.zeros(nf), one_run)
     np.testing.assert_allclose(drho[fl], d_ref, rtol=1e-9, atol=1e-9 * np.abs(d_ref).max())
     assert count == 0 and d2 == 0.0 and np.array_equal(x, pos) and np.array_equal(r, rho)
 
@@ -226,10 +227,9 @@ def test_passes_do_not_depend_on_the_split_into_runs_nor_on_the_wall_row_shortcu
     assert 0 < len(sim._work.wall_rows) < len(sim.sidx)
     s, nl, w = sim.sph, sim.nlist, sim._work_arrays()
     outs = []
-    for nchunk in (None, 1, 2, 3, 7):
-        bounds = None if nchunk is None else eq.balanced_chunks(sim.fidx, nl.cnt, nchunk)
-        if bounds is not None:
-            assert bounds[0] == 0 and bounds[-1] == len(sim.fidx) and np.all(np.diff(bounds) >= 0)
+    for nchunk in (None, 1, 2, 3, 7):  # None: every row a run of its own
+        bounds = np.arange(len(sim.fidx) + 1) if nchunk is None else eq.balanced_chunks(sim.fidx, nl.cnt, nchunk)
+        assert bounds[0] == 0 and bounds[-1] == len(sim.fidx) and np.all(np.diff(bounds) >= 0)
         acc, vel = np.zeros_like(sim.acc), sim.vel.copy()
         cj, cw, cc = np.zeros_like(w.cj), np.zeros_like(w.cw), np.zeros_like(w.cc)
         gw, dd, a2, v2 = np.zeros_like(w.gw), np.zeros_like(w.dd), np.zeros_like(w.a2), np.zeros_like(w.v2)

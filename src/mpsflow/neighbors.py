@@ -310,10 +310,8 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
     pl = periodic[dim - 1]
     r0 = reach if dim == 3 else 0
     r1 = reach if dim >= 2 else 0
-    anyper = False
-    for a in range(dim):
-        if period[a] > 0.0:
-            anyper = True
+    # neither a literal False reassigned nor a literal 0 count: each compiled _scan_run once more
+    anyper = period.max() > 0.0
     for k in nb.prange(n):
         i = np.int64(order[k])
         c = cid[i]
@@ -325,7 +323,7 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
         x0 = pos[i, 0]
         x1 = pos[i, 1] if dim > 1 else 0.0
         x2 = pos[i, 2] if dim > 2 else 0.0
-        w = 0
+        w = np.int64(0)
         for o0 in range(-r0, r0 + 1):
             k0 = c0 + o0
             if p0:

@@ -617,7 +617,7 @@ def _cycle(ro, ptr, mid, idx0, val0, idxc, valc, dinv, agg, chol, omega0, omega,
     index is signed (numba tests a signed index for wraparound on every access)."""
     L = ro.shape[0] - 1
     if L == 1:
-        _coarse_solve(chol, 0, ro[1], b, x, t)
+        _coarse_solve(chol, np.int64(0), ro[1], b, x, t)  # not a literal 0: one specialisation
         return
     count = np.zeros(L, np.int64)
     l = 0

@@ -429,7 +429,7 @@ def guard_due(pos, i, lo, hi, closed_hi, obs_lo, obs_hi):
 
 @nb.njit(cache=True, parallel=True, error_model="numpy")
 def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p, half_dt, dt, rho0, b, gamma,
-               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, ref, period, disp2, bounds=None):
+               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, ref, period, disp2, bounds):
     """First half of a kick-drift-kick step on the fluid (see the notes above), one pass:
 
     v^{n+1/2} = v^n + dt/2 a^n; D rho_i/Dt = rho_i sum_j V_j F x_ij . v_ij + D_i (continuity, Monaghan
@@ -441,7 +441,8 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
     v^{n+1/2} is formed on the fly from ``vel`` and ``acc`` (the same operation as the kick), so
     that ``vel`` keeps v^n during the pass: v^{n+1/2} goes to the velocity columns of ``S`` only,
     and :func:`fluid_forces` writes v^{n+1} into ``vel``. ``bounds``: the fluid rows in runs, one
-    per thread (:func:`balanced_chunks`); None: numba's split.
+    per thread (:func:`balanced_chunks`; no default, so that every caller compiles the same
+    specialisation).
     Returns (guard corrections, largest squared displacement from ``ref``, the last neighbour build).
     """
     nf = fidx.shape[0]
@@ -452,10 +453,7 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
     for a in range(dim):
         if period[a] > 0.0:
             anyper = True
-    if bounds is None:
-        bb = np.arange(nf + 1)
-    else:
-        bb = bounds
+    bb = bounds
     due = 0
     for t in nb.prange(bb.shape[0] - 1):
         for k in range(bb[t], bb[t + 1]):
@@ -729,7 +727,7 @@ _fluid_rows_3d = _make_fluid_rows(True)
 
 @nb.njit(cache=True)
 def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, alpha, wall_viscous, delta,
-                 fourtakas, period, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, bounds=None):
+                 fourtakas, period, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, bounds):
     """The fluid rows' pass at (x^{n+1}, rho^{n+1}), one kernel evaluation per pair:
 
     * with ``momentum``: the acceleration (:func:`momentum_rate`: pressure gradient, Monaghan 1992;
@@ -744,7 +742,7 @@ def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, al
       Colagrossi 2009; Fourtakas et al. 2019 with ``fourtakas``; ``delta`` = 0: off).
 
     Row k of the outputs belongs to fluid particle i = fidx[k]. ``bounds``: the rows in runs, one
-    per thread (:func:`balanced_chunks`); None: one run.
+    per thread (:func:`balanced_chunks`; no default, as ``start_step``).
 
     Each row is three loops over per-run scratch (:func:`_make_fluid_rows`), with the floating-point
     operations of :func:`momentum_rate` and :func:`continuity_rate` and their sums in the same
@@ -763,14 +761,8 @@ def fluid_forces(S, fidx, nbr, cnt, kernel, h, sig, m, gravity, rho0, c0, nu, al
     wall_nu = 1.0 if wall_viscous else 0.0
     two_delta_hc0 = 2.0 * delta * h * c0
     hydro = rho0 / (c0 * c0) if fourtakas else 0.0
-    anyper = False
-    for a in range(dim):
-        if period[a] > 0.0:
-            anyper = True
-    if bounds is None:
-        b = np.array([0, fidx.shape[0]], np.int64)
-    else:
-        b = bounds
+    anyper = period.max() > 0.0  # not a literal False reassigned: that compiled the rows' kernel twice
+    b = bounds
     if dim3:
         _fluid_rows_3d(S, fidx, nbr, cnt, kernel, inv_h, sig, m, gravity, r2cut, eta2, ach, nu, wall_nu,
                        two_delta_hc0, hydro, period, anyper, momentum, half_dt, acc, vel, cj, cw, cc, gw, dd, a2, v2, b)
