@@ -229,7 +229,6 @@ def main(argv=None) -> int:
     if out.exists() and not out.is_file():
         print(f"mpsflow bench: --json = '{out}' is not a file", file=sys.stderr)
         return 2
-    rows = []
     plan = [("dam_break_2d", lab, f, sq if a.quick else s) for lab, f, s, sq in SIZES_2D] + \
            [("dam_break_3d", lab, f, sq if a.quick else s) for lab, f, s, sq in SIZES_3D]
     plan = [p for p in plan if p[3] > 0 and (a.only is None or p[1] in a.only)]
