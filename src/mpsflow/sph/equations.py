@@ -449,10 +449,7 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
     dim = pos.shape[1]
     dim3 = dim == 3
     V, R = dim, 2 * dim
-    anyper = False
-    for a in range(dim):
-        if period[a] > 0.0:
-            anyper = True
+    anyper = period.max() > 0.0  # as in fluid_forces: not a literal False reassigned
     bb = bounds
     due = 0
     for t in nb.prange(bb.shape[0] - 1):
@@ -526,10 +523,7 @@ def wall_state(S, sidx, kind, nbr, cnt, kernel, h, sig, gravity, rho0, b, gamma,
     gx, gy = gravity[0], gravity[1]
     gz = gravity[2] if dim3 else 0.0
     V, R = dim, 2 * dim
-    anyper = False
-    for a in range(dim):
-        if period[a] > 0.0:
-            anyper = True
+    anyper = period.max() > 0.0  # as in fluid_forces: not a literal False reassigned
     for k in nb.prange(sidx.shape[0]):
         w = sidx[k]
         sw = 0.0
