@@ -78,6 +78,23 @@ def test_neighbor_list_matches_brute_force_and_periodic_images():
         assert got == want
 
 
+def test_inactive_particles_get_no_row_but_stay_neighbours():
+    """MPS's dummy particles: no list of their own (the search skips them), yet every active row
+    within reach still lists them, as a brute-force search does."""
+    rng = np.random.default_rng(4)
+    pos = rng.random((500, 3))
+    active = rng.random(500) < 0.6
+    nl = NeighborList([0, 0, 0], [1, 1, 1], 0.15, 0.03, short_cutoff=0.1)
+    nl.build(pos, active)
+    r = np.sqrt(((pos[None, :, :] - pos[:, None, :]) ** 2).sum(-1))
+    ptr, end, idx = nl.full
+    assert np.all(end[~active] == ptr[:-1][~active])  # empty rows
+    for i in np.flatnonzero(active):
+        want = set(np.flatnonzero((r[i] < 0.18) & (np.arange(500) != i)).tolist())
+        assert set(idx[ptr[i]:end[i]].tolist()) == want
+    assert (~active[idx]).sum() > 0.3 * len(idx)  # inactive neighbours are there
+
+
 def test_short_list_is_the_prefix_of_each_row_within_its_radius():
     rng = np.random.default_rng(2)
     pos = rng.random((400, 2))

@@ -185,12 +185,12 @@ class NeighborList:
     def build(self, pos: np.ndarray, active: np.ndarray | None = None) -> None:
         n = pos.shape[0]
         if active is not None:
-            self.active = active
+            self.active = np.ascontiguousarray(active, np.bool_)
         elif getattr(self, "active", None) is None or self.active.shape[0] != n:
             self.active = np.ones(n, np.bool_)
         # the search of FixedNeighborList (cell-sorted positions, one contiguous run of cells
         # per stencil row) into fixed-capacity rows, then packed into CSR; every particle is
-        # "full" (lists every neighbour), inactive rows are emptied when packing
+        # "full" (lists every neighbour), inactive ones get no row (not scanned, and emptied when packing)
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
         order, start = bin_by_cell(2 * cid, 2 * int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
@@ -208,7 +208,7 @@ class NeighborList:
         ps = pos[order]
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
-                       self._full, rows, self._cnt, self.reach, r2s)
+                       self._full, self.active, rows, self._cnt, self.reach, r2s)
             most = int(self._cnt.max()) if n else 0
             if most <= self._cap:
                 break
@@ -288,9 +288,10 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, nbr, cnt, reach, r2short):
+def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, listed, nbr, cnt, reach, r2short):
     """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
-    caller grows it and fills again). Particles are visited in cell order; ``order``/``start``
+    caller grows it and fills again). A particle not ``listed`` gets an empty row (cnt 0) and costs
+    no scan (MPS: the dummy particles, 44% of the 3D dam break's; they still appear as neighbours). Particles are visited in cell order; ``order``/``start``
     sort them by (cell, not full): cell c holds order[start[2c]:start[2c+2]], its ``full``
     particles first, up to start[2c+1]. Neighbours within r2short are stored as -1 - j (none
     with r2short = -1: every entry is a plain index; no default, so that every caller compiles the same
@@ -314,6 +315,9 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
     anyper = period.max() > 0.0
     for k in nb.prange(n):
         i = np.int64(order[k])
+        if not listed[i]:
+            cnt[i] = 0
+            continue
         c = cid[i]
         cl = c % nl
         c //= nl
@@ -391,6 +395,7 @@ class FixedNeighborList:
         self.nbr = np.zeros((0, max(int(capacity), 1)), np.int32)
         self.cnt = np.zeros(0, np.int32)
         self.full = np.zeros(0, np.bool_)
+        self._listed = np.zeros(0, np.bool_)
         self._ref = None
         self.builds = 0
 
@@ -400,6 +405,8 @@ class FixedNeighborList:
             self.full = np.ascontiguousarray(full, np.bool_)
         elif self.full.shape[0] != n:
             self.full = np.ones(n, np.bool_)
+        if self._listed.shape[0] != n:
+            self._listed = np.ones(n, np.bool_)  # every particle gets its row
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
         # sorted by (cell, not full): a stable sort, so with the fluid numbered first (geometry does)
         # the order is the plain cell order and the rows are the same as before this split
@@ -412,7 +419,7 @@ class FixedNeighborList:
         ps = pos[order]
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
-                       self.full, self.nbr, self.cnt, self.reach, -1.0)
+                       self.full, self._listed, self.nbr, self.cnt, self.reach, -1.0)
             most = int(self.cnt.max()) if n else 0
             if most <= self.nbr.shape[1]:
                 break

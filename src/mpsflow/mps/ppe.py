@@ -1160,15 +1160,16 @@ def _damped_normal_cg(col, val, start, stop, rhs, dinv, damp2, y, from_zero, ato
     return it, res
 
 
-def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=None, g_ref=None):
+def solve_damped_least_squares(G: BlockRows, b, x_ref, damp2, atol, maxiter, y0=None, g_ref=None, norms2=None):
     """min |G x - b|^2 + damp2 |x - x_ref|^2 by Jacobi-preconditioned CG on the normal equations
     (G^T G + damp2 I) y = G^T (b - G x_ref), x = x_ref + y, matrix-free (two block products an
     iteration, fused in ``operators.blocks_normal_apply_into``; the loop compiled,
     ``_damped_normal_cg``), from y0 (default 0), stopping at |residual| <= atol. Returns
     (x, iterations, |residual|); a breakdown (p.Ap = 0) raises ZeroDivisionError as ``solve_spd``
-    does. ``g_ref``: G x_ref, if the caller has it."""
+    does. ``g_ref``: G x_ref, and ``norms2``: G's squared column norms (``G.column_norms2()``), if the
+    caller has them (each is a pass over G)."""
     rhs = G.rmatvec(b - (G @ x_ref if g_ref is None else g_ref))
-    dinv = 1.0 / (G.column_norms2() + damp2)
+    dinv = 1.0 / ((G.column_norms2() if norms2 is None else norms2) + damp2)
     y = np.zeros(G.m) if y0 is None else np.array(y0, dtype=np.float64, copy=True)
     r, p, q = np.empty(G.m), np.empty(G.m), np.empty(G.m)
     it, res = _damped_normal_cg(G.col, G.val, G.start, G.stop, rhs, dinv, float(damp2), y, y0 is None, float(atol),

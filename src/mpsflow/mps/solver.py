@@ -419,7 +419,8 @@ class MPSSimulation(ParticleSimulation):
             G = self.gradient_matrix(pos, unknown, m, surface)
             x_ref = p_ref[unknown_mask]
         anchor = s.real_pressure_anchor if anchor is None else anchor
-        damp2 = anchor ** 2 * float(G.column_norms2().sum()) / max(m, 1)
+        norms2 = G.column_norms2()  # the CG's Jacobi diagonal less damp2, and the anchor's scale
+        damp2 = anchor ** 2 * float(norms2.sum()) / max(m, 1)
         self.timers["real_pressure_assembly"] = self.timers.get("real_pressure_assembly", 0.0) + _time.perf_counter() - t
         t = _time.perf_counter()
         # the accuracy of a solve from zero to REAL_PRESSURE_TOLERANCE: relative to G^T b, not to the small rhs
@@ -427,7 +428,7 @@ class MPSSimulation(ParticleSimulation):
         y0 = None if guess is None else guess[unknown_mask]
         g_ref = G @ x_ref
         x, it, res = self._without_breakdown(solve_damped_least_squares, "real-pressure solve", G, target, x_ref,
-                                             damp2, atol, s.max_iterations, y0, g_ref)
+                                             damp2, atol, s.max_iterations, y0, g_ref, norms2)
         self.stats.setdefault("real_pressure_iterations", []).append(int(it))
         bn = max(float(np.linalg.norm(target)), 1e-300)
         self.stats.setdefault("real_pressure_residual_ref", []).append(float(np.linalg.norm(g_ref - target)) / bn)
