@@ -17,7 +17,10 @@ size), steps the simulation a fixed number of times without output, and reports:
   a later step first uses compiles then), and the time to the first step on a warm cache (the
   default cache, after the cold run filled it);
 * the JIT compile inside each row's timed loop: a row that compiled there (a path its size
-  takes first, on a cold cache) is measured again.
+  takes first, on a cold cache) is measured again;
+* the 2D cost per particle-step at 1.3M against 20k: with both sizes in a pass, 20k runs once
+  more right before and right after 1.3M, and the ratio takes those two (the host's speed drifts
+  within minutes; the pass's own 20k row ran before 80k and 320k).
 
 Sizes count fluid particles: the 2D dam break as shipped (``dam_break_2d``, 5 000) and at 4x,
 16x, 64x and 256x as many (l0 halved each time, 20 k .. 1.3 M), the 3D dam break
@@ -30,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -169,6 +173,17 @@ def _run_child(case_name, factor, steps, cache_dir=None, timeout=3600) -> dict:
     return res
 
 
+def _bracket_run(plan_entry, when) -> dict:
+    """The 2D 20k size run once more right ``when`` ("before" / "after") the 1.3M size, for their cost
+    ratio (printed, kept in the pass's ``bracket_20k``, not in the 20k row's median)."""
+    case_name, label, factor, steps = plan_entry
+    r = _run_child(case_name, factor, steps)
+    r["label"], r["bracket"] = label, f"{when} 2D 1.3M"
+    r.setdefault("factor", factor)
+    print(_fmt({**r, "label": f"{label} {when[0]}"}), flush=True)
+    return r
+
+
 def _fmt(r: dict) -> str:
     if "error" in r:
         return f"{r['case']:14s} x{r['factor']:<6g} failed: {r['error']}"
@@ -232,6 +247,7 @@ def main(argv=None) -> int:
     plan = [("dam_break_2d", lab, f, sq if a.quick else s) for lab, f, s, sq in SIZES_2D] + \
            [("dam_break_3d", lab, f, sq if a.quick else s) for lab, f, s, sq in SIZES_3D]
     plan = [p for p in plan if p[3] > 0 and (a.only is None or p[1] in a.only)]
+    ref = {p[1]: p for p in plan}
     print(f"mpsflow bench{' --quick' if a.quick else ''}: {platform.machine()}, {os.cpu_count()} cores, "
           f"NUMBA_NUM_THREADS={os.environ.get('NUMBA_NUM_THREADS', 'default')}, "
           f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}, "
@@ -260,7 +276,10 @@ def main(argv=None) -> int:
               f"(process {startup['warm_process_s']:.1f} s)")
         print(f"{'size':8s} {'all':>8s} {'fluid':>8s} {'steps':>5s} {'p-steps/s':>10s} {'wall/sim':>9s} {'ppe it':>6s} "
               f"{'max':>5s} {'peak MB':>8s} {'B/part':>7s} {'B/p lib':>7s}  | time split")
+        bracket = {}
         for case_name, label, factor, steps in plan:
+            if label == "2D 1.3M" and "2D 20k" in ref:
+                bracket["before"] = _bracket_run(ref["2D 20k"], "before")
             r = _run_child(case_name, factor, steps)
             if r.get("jit_loop_s", 0.0) > JIT_RERUN_S:
                 # a path first taken inside the timed loop compiled there (a cold cache for this size):
@@ -273,9 +292,12 @@ def main(argv=None) -> int:
             r.setdefault("factor", factor)
             rows.append(r)
             print(_fmt(r), flush=True)
+            if label == "2D 1.3M" and "before" in bracket:
+                bracket["after"] = _bracket_run(ref["2D 20k"], "after")
         for r in rows:
             r["pass"] = k
-        passes.append({"startup": startup, "rows": rows})
+        passes.append({"startup": startup, "rows": rows, "bracket_20k": [bracket[w] for w in ("before", "after")
+                                                                          if w in bracket]})
     rows = [r for p in passes for r in p["rows"]]
     startup = _median_startup([p["startup"] for p in passes])
     summary = _summary(rows)
@@ -290,10 +312,14 @@ def main(argv=None) -> int:
     for p in passes:
         by_pass = {r["label"]: r for r in p["rows"] if "error" not in r}
         if "2D 20k" in by_pass and "2D 1.3M" in by_pass:
-            ratios.append(by_pass["2D 20k"]["particle_steps_per_s"] / by_pass["2D 1.3M"]["particle_steps_per_s"])
+            # the 20 k rate of the two runs right before and after the 1.3 M one (their geometric mean):
+            # the host's speed drifts by 30-60% within an hour, and the pass's own 20 k row ran minutes earlier
+            near = [b["particle_steps_per_s"] for b in p["bracket_20k"] if "error" not in b]
+            r20 = math.exp(sum(math.log(v) for v in near) / len(near)) if near else by_pass["2D 20k"]["particle_steps_per_s"]
+            ratios.append(r20 / by_pass["2D 1.3M"]["particle_steps_per_s"])
     if ratios:
-        print(f"2D cost per particle-step, 1.3M against 20k (each pass's own pair): median {_median(ratios):.2f} "
-              f"({min(ratios):.2f}-{max(ratios):.2f} over {len(ratios)})")
+        print(f"2D cost per particle-step, 1.3M against 20k (each pass's 20k runs just before and after its 1.3M): "
+              f"median {_median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f} over {len(ratios)})")
     marginal = None
     if "2D 320k" in summary and "2D 1.3M" in summary:
         # the memory that scales with N, free of every fixed part: between the two largest 2D sizes
