@@ -291,7 +291,8 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
 def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, listed, nbr, cnt, reach, r2short):
     """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
     caller grows it and fills again). A particle not ``listed`` gets an empty row (cnt 0) and costs
-    no scan (MPS: the dummy particles, 44% of the 3D dam break's; they still appear as neighbours). Particles are visited in cell order; ``order``/``start``
+    no scan (MPS: the dummy particles, a third of the 3D dam break's; they still appear as neighbours).
+    Particles are visited in cell order; ``order``/``start``
     sort them by (cell, not full): cell c holds order[start[2c]:start[2c+2]], its ``full``
     particles first, up to start[2c+1]. Neighbours within r2short are stored as -1 - j (none
     with r2short = -1: every entry is a plain index; no default, so that every caller compiles the same
