@@ -329,7 +329,8 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(".json.tmp")
     tmp.write_text(json.dumps({"startup": startup, "rows": rows, "summary": summary, "passes": a.repeat,
-                               "cost_ratio_1_3m_to_20k": ratios, "quick": a.quick,
+                               "cost_ratio_1_3m_to_20k": ratios, "bracket_20k": [p["bracket_20k"] for p in passes],
+                               "quick": a.quick,
                                "bytes_per_added_particle_2d_320k_to_1_3m": marginal,
                                "date": datetime.now(timezone.utc).isoformat(timespec="seconds")}, indent=1))
     tmp.replace(out)

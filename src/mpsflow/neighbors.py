@@ -92,16 +92,16 @@ def _bin_into(cid, start, order):
     start[0] = 0
 
 
-def _pack_rows(rows, cnt, active, short):
-    """CSR list (ptr, idx, send) of the fixed-capacity rows ``rows[i, :cnt[i]]``, int32 indices; rows
-    of particles that are not ``active`` are left empty. With ``short`` each row holds first the
+def _pack_rows(rows, cnt, short):
+    """CSR list (ptr, idx, send) of the fixed-capacity rows ``rows[i, :cnt[i]]``, int32 indices (a
+    particle the search gave no row has cnt 0). With ``short`` each row holds first the
     entries marked -1 - j by the search (the short list), then the others, each part in the
     search's order, and ``send[i]`` ends row i's short part; without it ``send`` is ptr[1:].
     The list is made by numpy (huge pages: as a numba array it was a fresh mmap of 4 KB pages at
     every build, 37 k page faults at 1.3 M particles) and filled by ``_fill_packed``."""
     n = cnt.shape[0]
     ptr = np.zeros(n + 1, np.int64)
-    np.cumsum(np.where(active, cnt, 0), out=ptr[1:])
+    np.cumsum(cnt, out=ptr[1:])
     idx = np.empty(int(ptr[n]), np.int32)
     send = np.empty(n, np.int64) if short else ptr[1:]
     _fill_packed(rows, ptr, idx, short, send)
@@ -190,7 +190,7 @@ class NeighborList:
             self.active = np.ones(n, np.bool_)
         # the search of FixedNeighborList (cell-sorted positions, one contiguous run of cells
         # per stencil row) into fixed-capacity rows, then packed into CSR; every particle is
-        # "full" (lists every neighbour), inactive ones get no row (not scanned, and emptied when packing)
+        # "full" (lists every neighbour), inactive ones get no row (not scanned)
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
         order, start = bin_by_cell(2 * cid, 2 * int(np.prod(self.ncell)))
         r2 = (self.cutoff + self.skin) ** 2
@@ -214,7 +214,7 @@ class NeighborList:
                 break
             self._cap = most + most // 8 + 4  # grow and fill again
             rows = np.empty((n, self._cap), np.int32)
-        self.ptr, self.idx, self.send = _pack_rows(rows, self._cnt, self.active, r2s >= 0.0)
+        self.ptr, self.idx, self.send = _pack_rows(rows, self._cnt, r2s >= 0.0)
         if self._ref is not None and self._ref.shape == pos.shape:
             np.copyto(self._ref, pos)
         else:
