@@ -92,9 +92,9 @@ def _bin_into(cid, start, order):
     start[0] = 0
 
 
-def _pack_rows(rows, cnt, short):
-    """CSR list (ptr, idx, send) of the fixed-capacity rows ``rows[i, :cnt[i]]``, int32 indices (a
-    particle the search gave no row has cnt 0). With ``short`` each row holds first the
+def _pack_rows(rows, slot, cnt, short):
+    """CSR list (ptr, idx, send) of the fixed-capacity rows ``rows[slot[i], :cnt[i]]``, int32 indices (a
+    particle the search gave no row, slot[i] < 0, has cnt 0). With ``short`` each row holds first the
     entries marked -1 - j by the search (the short list), then the others, each part in the
     search's order, and ``send[i]`` ends row i's short part; without it ``send`` is ptr[1:].
     The list is made by numpy (huge pages: as a numba array it was a fresh mmap of 4 KB pages at
@@ -104,31 +104,34 @@ def _pack_rows(rows, cnt, short):
     np.cumsum(cnt, out=ptr[1:])
     idx = np.empty(int(ptr[n]), np.int32)
     send = np.empty(n, np.int64) if short else ptr[1:]
-    _fill_packed(rows, ptr, idx, short, send)
+    _fill_packed(rows, slot, ptr, idx, short, send)
     return ptr, idx, send
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _fill_packed(rows, ptr, idx, short, send):
-    """idx[ptr[i]:ptr[i+1]] = row i of ``rows``; with ``short`` the short part first and ``send[i]``
-    its end (see ``_pack_rows``; ``send`` is not touched without it)."""
+def _fill_packed(rows, slot, ptr, idx, short, send):
+    """idx[ptr[i]:ptr[i+1]] = particle i's row of ``rows`` (rows[slot[i]]; an empty row where
+    slot[i] < 0); with ``short`` the short part first and ``send[i]`` its end (see ``_pack_rows``;
+    ``send`` is not touched without it)."""
     n = ptr.shape[0] - 1
     if not short:
         for i in nb.prange(n):
             p0 = ptr[i]
+            r = max(slot[i], 0)
             for q in range(ptr[i + 1] - p0):
-                idx[p0 + q] = rows[i, q]
+                idx[p0 + q] = rows[r, q]
         return
     for i in nb.prange(n):
         p0 = ptr[i]
         m = ptr[i + 1] - p0
+        r = max(slot[i], 0)
         s = 0
         for q in range(m):
-            s += rows[i, q] < 0
+            s += rows[r, q] < 0
         a = p0
         b = p0 + s
         for q in range(m):
-            j = rows[i, q]
+            j = rows[r, q]
             if j < 0:
                 idx[a] = -1 - j
                 a += 1
@@ -204,17 +207,25 @@ class NeighborList:
         self.ptr = np.zeros(1, np.int64)
         self.idx = np.zeros(0, np.int32)
         self.send = self.ptr[1:]
-        rows = np.empty((n, self._cap), np.int32)
+        # the search's rows only for the active particles (MPS's dummies are a third of the 3D case's):
+        # particle i's row is rows[slot[i]]; at 3D 100 k the build is the step's peak. The slots (4 bytes
+        # a particle) live only for the build
+        slot = np.cumsum(self.active, dtype=np.int32)
+        listed = int(slot[-1]) if n else 0
+        slot -= 1
+        slot[~self.active] = -1
+        rows = np.empty((listed, self._cap), np.int32)
         ps = pos[order]
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
-                       self._full, self.active, rows, self._cnt, self.reach, r2s)
+                       self._full, slot, rows, self._cnt, self.reach, r2s)
             most = int(self._cnt.max()) if n else 0
             if most <= self._cap:
                 break
             self._cap = most + most // 8 + 4  # grow and fill again
-            rows = np.empty((n, self._cap), np.int32)
-        self.ptr, self.idx, self.send = _pack_rows(rows, self._cnt, r2s >= 0.0)
+            rows = None
+            rows = np.empty((listed, self._cap), np.int32)
+        self.ptr, self.idx, self.send = _pack_rows(rows, slot, self._cnt, r2s >= 0.0)
         if self._ref is not None and self._ref.shape == pos.shape:
             np.copyto(self._ref, pos)
         else:
@@ -258,9 +269,9 @@ def _max_disp2(pos, ref, period):
 
 # ----------------------------------------------------------------------------- fixed-row lists
 @nb.njit(cache=True)
-def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2short, nbr, cap, w):
-    """Append to row i the candidates ps[q0:q1] (cell-sorted positions) within r2max of
-    (x0, x1, x2) = pos[i] (unused axes 0); returns the new count. The candidate's index is read
+def _scan_run(ps, order, i, row, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2short, nbr, cap, w):
+    """Append to particle i's row (nbr[row]) the candidates ps[q0:q1] (cell-sorted positions) within
+    r2max of (x0, x1, x2) = pos[i] (unused axes 0); returns the new count. The candidate's index is read
     only for the ones inside the radius; those within r2short are stored as -1 - j (marked for
     the short list)."""
     for q in range(q0, q1):
@@ -282,16 +293,16 @@ def _scan_run(ps, order, i, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2sh
             j = np.int64(order[q])  # signed for the short mark -1 - j (``order`` is an unsigned view)
             if j != i:
                 if w < cap:
-                    nbr[i, w] = -1 - j if r2 < r2short else j
+                    nbr[row, w] = -1 - j if r2 < r2short else j
                 w += 1
     return w
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
-def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, listed, nbr, cnt, reach, r2short):
-    """Fixed-capacity neighbour rows: nbr[i, :cnt[i]] (cnt may exceed the capacity: then the
-    caller grows it and fills again). A particle not ``listed`` gets an empty row (cnt 0) and costs
-    no scan (MPS: the dummy particles, a third of the 3D dam break's; they still appear as neighbours).
+def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full, slot, nbr, cnt, reach, r2short):
+    """Fixed-capacity neighbour rows: nbr[slot[i], :cnt[i]] (cnt may exceed the capacity: then the
+    caller grows it and fills again). A particle with slot[i] < 0 gets no row (cnt 0) and costs no
+    scan (MPS: the dummy particles, a third of the 3D dam break's; they still appear as neighbours).
     Particles are visited in cell order; ``order``/``start``
     sort them by (cell, not full): cell c holds order[start[2c]:start[2c+2]], its ``full``
     particles first, up to start[2c+1]. Neighbours within r2short are stored as -1 - j (none
@@ -316,9 +327,10 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
     anyper = period.max() > 0.0
     for k in nb.prange(n):
         i = np.int64(order[k])
-        if not listed[i]:
+        if slot[i] < 0:
             cnt[i] = 0
             continue
+        row = np.uint64(slot[i])
         c = cid[i]
         cl = c % nl
         c //= nl
@@ -357,21 +369,21 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
                         b0 = 0
                         b1 = hi - nl
                 if fi:
-                    w = _scan_run(ps, order, i, x0, x1, x2, start[2 * (base + a0)], start[2 * (base + a1 + 1)],
-                                  dim, anyper, period, r2max, r2short, nbr, cap, w)
+                    w = _scan_run(ps, order, i, row, x0, x1, x2, start[2 * (base + a0)],
+                                  start[2 * (base + a1 + 1)], dim, anyper, period, r2max, r2short, nbr, cap, w)
                     if b1 >= b0:
-                        w = _scan_run(ps, order, i, x0, x1, x2, start[2 * (base + b0)], start[2 * (base + b1 + 1)],
-                                      dim, anyper, period, r2max, r2short, nbr, cap, w)
+                        w = _scan_run(ps, order, i, row, x0, x1, x2, start[2 * (base + b0)],
+                                      start[2 * (base + b1 + 1)], dim, anyper, period, r2max, r2short, nbr, cap, w)
                 else:
                     for cc in range(a0, a1 + 1):
                         q = 2 * (base + cc)
                         if start[q + 1] > start[q]:
-                            w = _scan_run(ps, order, i, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
+                            w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
                                           r2max, r2short, nbr, cap, w)
                     for cc in range(b0, b1 + 1):
                         q = 2 * (base + cc)
                         if start[q + 1] > start[q]:
-                            w = _scan_run(ps, order, i, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
+                            w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
                                           r2max, r2short, nbr, cap, w)
         cnt[i] = w
 
@@ -396,7 +408,7 @@ class FixedNeighborList:
         self.nbr = np.zeros((0, max(int(capacity), 1)), np.int32)
         self.cnt = np.zeros(0, np.int32)
         self.full = np.zeros(0, np.bool_)
-        self._listed = np.zeros(0, np.bool_)
+        self._slot = np.zeros(0, np.int32)
         self._ref = None
         self.builds = 0
 
@@ -406,8 +418,8 @@ class FixedNeighborList:
             self.full = np.ascontiguousarray(full, np.bool_)
         elif self.full.shape[0] != n:
             self.full = np.ones(n, np.bool_)
-        if self._listed.shape[0] != n:
-            self._listed = np.ones(n, np.bool_)  # every particle gets its row
+        if self._slot.shape[0] != n:
+            self._slot = np.arange(n, dtype=np.int32)  # every particle gets its row, nbr[i]
         cid = _cell_index(pos, self.lo, self.inv_cell, self.ncell, self.periodic)
         # sorted by (cell, not full): a stable sort, so with the fluid numbered first (geometry does)
         # the order is the plain cell order and the rows are the same as before this split
@@ -420,7 +432,7 @@ class FixedNeighborList:
         ps = pos[order]
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
-                       self.full, self._listed, self.nbr, self.cnt, self.reach, -1.0)
+                       self.full, self._slot, self.nbr, self.cnt, self.reach, -1.0)
             most = int(self.cnt.max()) if n else 0
             if most <= self.nbr.shape[1]:
                 break
