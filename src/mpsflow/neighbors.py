@@ -223,7 +223,7 @@ class NeighborList:
             if most <= self._cap:
                 break
             self._cap = most + most // 8 + 4  # grow and fill again
-            rows = None
+            rows = None  # the old buffer let go before the larger one is made
             rows = np.empty((listed, self._cap), np.int32)
         self.ptr, self.idx, self.send = _pack_rows(rows, slot, self._cnt, r2s >= 0.0)
         if self._ref is not None and self._ref.shape == pos.shape:
