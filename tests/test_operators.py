@@ -95,6 +95,41 @@ def test_inactive_particles_get_no_row_but_stay_neighbours():
     assert (~active[idx]).sum() > 0.3 * len(idx)  # inactive neighbours are there
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_near_mask_from_the_marked_rows_is_the_brute_force_layer(dim):
+    """The free-surface layer (marked particles and the dst particles within re of one), taken from
+    the few marked rows and from every dst row, against a brute-force search: with inactive
+    particles (no row: never in the layer unless marked) and a periodic axis."""
+    from mpsflow.mps.operators import _near_mask_of_rows, near_mask
+
+    rng = np.random.default_rng(7 + dim)
+    n = 600 if dim == 2 else 900
+    pos = rng.random((n, dim))
+    period = np.array([1.0] + [0.0] * (dim - 1))
+    active = rng.random(n) < 0.8
+    nl = NeighborList([0] * dim, [1] * dim, 0.15, 0.03, period=period, short_cutoff=0.1)
+    nl.build(pos, active)
+    d = pos[None, :, :] - pos[:, None, :]
+    d[..., 0] -= np.round(d[..., 0])
+    r = np.sqrt((d ** 2).sum(-1))
+    marked = active & (rng.random(n) < 0.1)
+    dst = rng.random(n) < 0.7
+    re = 0.09
+    close = (r < re) & marked[None, :] & active[:, None]
+    np.fill_diagonal(close, False)
+    want = dst & (marked | close.any(1))
+    for lst in (nl.full, nl.short):
+        got = near_mask(pos, *lst, re, marked, dst, period, nl.active)
+        assert np.array_equal(got, want)
+        assert np.array_equal(_near_mask_of_rows(pos, *lst, re, marked, dst, period), want)
+    assert want.sum() > 2 * (dst & marked).sum()  # the layer is more than the marked ones
+    with_inactive = marked | ~active  # a marked particle without a row: the dst rows are scanned
+    close = (r < re) & with_inactive[None, :] & active[:, None]
+    np.fill_diagonal(close, False)
+    assert np.array_equal(near_mask(pos, *nl.full, re, with_inactive, dst, period, nl.active),
+                          dst & (with_inactive | close.any(1)))
+
+
 def test_short_list_is_the_prefix_of_each_row_within_its_radius():
     rng = np.random.default_rng(2)
     pos = rng.random((400, 2))

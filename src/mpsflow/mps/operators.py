@@ -1232,10 +1232,50 @@ def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period
         out[i, 2] = coef * g2
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
-def near_mask(pos, ptr, end, idx, re, marked, dst, period):
+def near_mask(pos, ptr, end, idx, re, marked, dst, period, rows=None):
     """``dst`` particles that are ``marked`` or have a ``marked`` neighbour within re (e.g. the
-    free-surface layer: the surface particles and the particles next to them)."""
+    free-surface layer: the surface particles and the particles next to them). ``rows``: the
+    particles that have a neighbour row (``NeighborList.active``; None: unknown). Where every
+    marked particle has a row and they are under a quarter of the particles (the free surface),
+    the marked rows are scanned and mark their neighbours (``_near_mask_from_marked``) instead of
+    every ``dst`` row looking for a marked neighbour: the same mask, since the rows are symmetric
+    (j is in i's row exactly when i is in j's, j having a row). Measured (nineteenth session):
+    3D 100 k 5.7 ms a call -> see docs/performance.md."""
+    if rows is not None:
+        seeds = np.flatnonzero(marked)
+        if 4 * seeds.size < pos.shape[0] and not (marked & ~rows).any():
+            return _near_mask_from_marked(pos, ptr, end, idx, re, seeds, dst, period)
+    return _near_mask_of_rows(pos, ptr, end, idx, re, marked, dst, period)
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _near_mask_from_marked(pos, ptr, end, idx, re, seeds, dst, period):
+    """``near_mask`` from the marked particles' rows (``seeds``, each with a row): each marks
+    itself and its ``dst`` neighbours within re that have a row of their own (a particle without
+    one, such as MPS's dummies, finds no marked neighbour in ``_near_mask_of_rows``). Threads may
+    mark one particle together: they all write True."""
+    n = pos.shape[0]
+    out = np.zeros(n, np.bool_)
+    m = seeds.shape[0]
+    nc = chunk_count(m)
+    for c in nb.prange(nc):
+        lo, hi = chunk_range(c, m, nc)
+        for k in range(np.uint64(lo), np.uint64(hi)):
+            i = seeds[k]
+            if dst[i]:
+                out[i] = True
+            for q in range(ptr[i], end[i]):
+                j = idx[q]
+                if out[j] or not dst[j] or end[j] <= ptr[j]:
+                    continue
+                if distance2(pos, i, j, period) < re * re:
+                    out[j] = True
+    return out
+
+
+@nb.njit(cache=True, parallel=PARALLEL)
+def _near_mask_of_rows(pos, ptr, end, idx, re, marked, dst, period):
+    """``near_mask`` from every ``dst`` particle's row: marked itself or a marked neighbour within re."""
     n, dim = pos.shape
     out = np.zeros(n, np.bool_)
     nc = chunk_count(n)

@@ -302,7 +302,8 @@ class MPSSimulation(ParticleSimulation):
             seed = self.free_surface
             if s.surface_onset == "adjacent_or_zero":  # or a particle at zero pressure (a void may open there)
                 seed = seed | (self._carries_pressure & (self.pressure <= 0.0))
-            surface &= op.near_mask(pos, *self._near(), self.re_n, seed, self._everyone, self.period)
+            surface &= op.near_mask(pos, *self._near(), self.re_n, seed, self._everyone, self.period,
+                                     self.nlist.active)
         self._count_at = None  # used once: no state carried between steps (checkpoints)
         return surface
 
@@ -452,7 +453,8 @@ class MPSSimulation(ParticleSimulation):
         start = np.zeros(len(rows) + 1, np.int64)
         np.cumsum((end[rows] - ptr[rows]).astype(np.int64) + 1, out=start[1:])
         if self.case.solver.gradient == "renormalised_interior":
-            renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period)
+            renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period,
+                                                  self.nlist.active)
         else:
             renorm = np.zeros(self.n, np.bool_)
         col, val = op.gradient_block_storage(int(start[-1]), pos.shape[1])
@@ -476,7 +478,7 @@ class MPSSimulation(ParticleSimulation):
             # renormalised away from the free surface; eq 19 with the P^ floor in the surface layer
             if surface is None:
                 surface = np.zeros(self.n, np.bool_)
-            layer = op.near_mask(pos, ptr, end, idx, self.re_g, surface, dst, self.period)
+            layer = op.near_mask(pos, ptr, end, idx, self.re_g, surface, dst, self.period, self.nlist.active)
             g = op.gradient_renormalised(pos, p, ptr, end, idx, self.re_g, self.grad_coef, src, dst & ~layer,
                                          self.period)
             g += op.gradient(pos, p, ptr, end, idx, self.re_g, self.grad_coef, src, dst & layer, self.period, True)
@@ -527,7 +529,7 @@ class MPSSimulation(ParticleSimulation):
         if s.shifting_near_boundary is not None:
             # the boundary layer: the fluid within re_l of a wall, dummy or free-surface particle
             layer = op.near_mask(pos, *self.nlist.full, self.re_l, surf | self.wall | self.dummy, f,
-                                 self.period)
+                                 self.period, self.nlist.active)
             dr[layer] = -(s.shifting_near_boundary * self.l0 ** 2 / self.n0) * g[layer]
         if surf.any():
             nrm = g[surf]
@@ -566,7 +568,7 @@ class MPSSimulation(ParticleSimulation):
             if surface is not None:
                 marked = marked | (surface & self.fluid)
             near = op.near_mask(pos, *self.nlist.full, s.dynamic_stabilization_layer * self.l0,
-                                marked, self.fluid, self.period)
+                                marked, self.fluid, self.period, self.nlist.active)
             moving = self.fluid & near
         if s.dynamic_stabilization_reference in ("affine", "affine_approach"):
             # only the part of a close pair's relative velocity that the smooth flow does not explain
