@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e ".[test]"
+	$(BIN)/mpsflow warmup  # the seed's case's kernels compiled into numba's cache (~45 s, once)
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -109,3 +109,9 @@ def test_cli_study_runs_the_named_study_with_its_options(monkeypatch, capsys, tm
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nope" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_warmup_refuses_an_unknown_method_in_one_line(capsys):
+    assert main(["warmup", "mps", "no_such_method"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "'no_such_method'" in err and "mps3d" in err

@@ -1,6 +1,7 @@
 """Command line: ``mpsflow cases``,
 ``mpsflow run CASE [--out DIR] [--set KEY=VALUE ...] [--force]`` / ``mpsflow run [CASE] --resume DIR``,
-``mpsflow bench [--quick] [--repeat N]`` and ``mpsflow study pressure [--quick]``.
+``mpsflow bench [--quick] [--repeat N]``, ``mpsflow study pressure [--quick]`` and
+``mpsflow warmup [METHOD ...]``.
 
 Exit codes: 0 done, 2 bad input (case, output folder, checkpoint), 3 the simulation went
 wrong, 130 / 143 stopped by SIGINT / SIGTERM (after a checkpoint). Errors are one line.
@@ -45,6 +46,9 @@ def _parser() -> argparse.ArgumentParser:
     st.add_argument("--quick", action="store_true", help="short runs (minutes), for a smoke check")
     st.add_argument("--out", default="runs/pressure-study", help="where the runs go")
     st.add_argument("--docs", default="docs", help="where the tables and plots go")
+    w = sub.add_parser("warmup", help="compile the kernels into numba's cache now (make does it after the install)")
+    w.add_argument("methods", nargs="*", default=["mps"], metavar="METHOD",
+                   help="mps (the seed's 2D case, default), mps3d, wcsph, shell, or all")
     return p
 
 
@@ -73,6 +77,12 @@ def main(argv=None) -> int:
             return bench_main((["--quick"] if args.quick else []) + ["--json", args.json]
                               + (["--only", *args.only] if args.only is not None else [])
                               + ["--repeat", str(args.repeat)])
+        if args.command == "warmup":
+            from .warmup import WARMUPS, warm
+
+            methods = list(WARMUPS) if "all" in args.methods else args.methods
+            print(f"warmup: {warm(methods):.1f} s in all; the kernels are in numba's cache")
+            return 0
         if args.command == "study":
             from .studies.pressure import main as study_main
 
