@@ -1240,7 +1240,7 @@ def near_mask(pos, ptr, end, idx, re, marked, dst, period, rows=None):
     the marked rows are scanned and mark their neighbours (``_near_mask_from_marked``) instead of
     every ``dst`` row looking for a marked neighbour: the same mask, since the rows are symmetric
     (j is in i's row exactly when i is in j's, j having a row). Measured (nineteenth session):
-    3D 100 k 5.7 ms a call -> see docs/performance.md."""
+    the four calls of a 3D 100 k step 22.9 -> 13.2 ms."""
     if rows is not None:
         seeds = np.flatnonzero(marked)
         if 4 * seeds.size < pos.shape[0] and not (marked & ~rows).any():
