@@ -30,7 +30,9 @@ def _capture(case, steps, overrides=(), with_positions=False):
     got = []
     real = mps_solver.solve_spd
 
-    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, **kw):
+    def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, rows=None, **kw):
+        if rows is not None:  # x0 and pos given for every particle: the unknowns' own
+            x0, pos = x0[rows], (None if pos is None else pos[rows])
         sys_ = (A.copy(), diag_pos.copy(), np.array(b), np.array(x0))
         got.append(sys_ + (np.array(pos), spacing) if with_positions else sys_)
         return real(A, diag_pos, b, x0, rtol, maxiter, "mic")  # fast; the trajectory agrees to rtol
@@ -205,7 +207,10 @@ def dam_break_sizes():
         got = []
         real = mps_solver.solve_spd
 
-        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, **kw):
+        def spy(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None, rows=None,
+                **kw):
+            if rows is not None:
+                x0, pos = x0[rows], pos[rows]
             got.append((A.copy(), diag_pos.copy(), np.array(b), np.array(x0), np.array(pos), spacing))
             return real(A, diag_pos, b, x0, rtol, maxiter, "mic")
 
@@ -354,6 +359,24 @@ def test_auto_picks_by_size(dam_break_sizes, monkeypatch):
     assert ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "auto", pos=pos, spacing=l0)[1] == it_mic
     monkeypatch.setattr(ppe, "AUTO_MULTIGRID_FROM", {2: 1000, 3: 1000})
     assert ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, "auto", pos=pos, spacing=l0)[1] == it_mg
+
+
+@pytest.mark.parametrize("pc", ["jacobi", "mic", "multigrid"])
+def test_rows_take_the_unknowns_start_and_positions_from_every_particles(dam_break_sizes, pc):
+    """``rows``: the start and the positions given for every particle (the unknowns among others)
+    solve exactly as the unknowns' own arrays do."""
+    A, dp, b, x0, pos, l0 = dam_break_sizes[1.0]
+    m = len(b)
+    rng = np.random.default_rng(3)
+    rows = np.zeros(m + 700, bool)
+    rows[np.sort(rng.choice(m + 700, m, replace=False))] = True
+    x0_all = rng.random(m + 700)
+    pos_all = rng.random((m + 700, pos.shape[1]))
+    x0_all[rows], pos_all[rows] = x0, pos
+    want = ppe.solve_spd(A, dp, b, x0, 1e-8, 5000, pc, pos=pos, spacing=l0, partitioned=True)
+    got = ppe.solve_spd(A, dp, b, x0_all, 1e-8, 5000, pc, pos=pos_all, spacing=l0, partitioned=True, rows=rows)
+    assert np.array_equal(got[0], want[0]) and got[1:] == want[1:]
+    assert np.array_equal(x0_all[rows], x0)  # the start is not written
 
 
 @pytest.mark.parametrize("f", [1.0, 0.5])

@@ -343,10 +343,12 @@ class Hierarchy:
     """
 
     def __init__(self, A, pos=None, spacing=None, cell=CELL, coarse_size=COARSE_SIZE, theta=0.25,
-                 block_sweeps_from=BLOCK_SWEEPS_FROM, diagonal=None):
+                 block_sweeps_from=BLOCK_SWEEPS_FROM, diagonal=None, rows=None):
         """``diagonal``: the positions of A's diagonal entries, given when each row of A is stored
         [j < i ..., diagonal, j > i ...] (``assemble_ppe``'s rows): the finest level then takes A's
-        rows as they are without a pass over its entries to check them."""
+        rows as they are without a pass over its entries to check them. ``rows``: ``pos`` holds
+        every particle and the unknowns are pos[rows] (their copy lives only while the cells are
+        taken)."""
         self.block_sweeps_from = int(block_sweeps_from)
         ptrs, idxs, vals, aggs, lows = [], [], [], [], [None]
         # A's row pointers as int64, as the coarse levels' are (scipy keeps them int32 where they fit):
@@ -355,7 +357,8 @@ class Hierarchy:
         ptr, idx, val = a_ptr, A.indices, A.data
         coords = None
         if pos is not None:
-            coords = _cell_coords(np.ascontiguousarray(pos, dtype=np.float64), cell * (spacing or 1.0))
+            coords = _cell_coords(np.ascontiguousarray(pos if rows is None else pos[rows], dtype=np.float64),
+                                  cell * (spacing or 1.0))
         ratio = 1
         while True:
             ptrs.append(ptr)

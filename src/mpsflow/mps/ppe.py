@@ -970,7 +970,7 @@ SPLIT_FROM = 2_000
 
 
 def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=None, spacing=None,
-              partitioned=False):
+              partitioned=False, rows=None):
     """Solve the SPD system A x = b to relative residual ``rtol``; returns (x, iterations, residual).
 
     ``x0`` is the initial guess; the residual returned is the true ||b - A x|| / ||b||
@@ -991,6 +991,11 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     - "auto": "multigrid" from AUTO_MULTIGRID_FROM[dim] unknowns on, "mic" below (dim from
       ``pos``, 2 without it).
 
+    ``rows``: x0 and ``pos`` are given for every particle, and the unknowns are the particles
+    ``rows`` (a mask): their start and positions are taken here, the positions only while the
+    preconditioner is set up, so that no masked copy lives through the solve (at 2D 1.3 M the
+    copies were 30 MB of eq 41's peak).
+
     ``partitioned``: each row of A is stored [j < i ..., diagonal, j > i ...] with its diagonal at
     ``diag_pos`` (``assemble_ppe``'s matrices): multigrid then uses the rows as they are without
     checking them.
@@ -1004,7 +1009,7 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     order: the same answer on every run, and on any thread count but for the one-thread
     ordering of the split ones.
     """
-    x = np.array(x0, dtype=np.float64, copy=True)
+    x = np.array(x0, dtype=np.float64, copy=True) if rows is None else np.ascontiguousarray(x0[rows], dtype=np.float64)
     b = np.ascontiguousarray(b, dtype=np.float64)
     if preconditioner == "auto":
         dim = 2 if pos is None else int(np.shape(pos)[1])
@@ -1013,6 +1018,8 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
         it, res = pcg_jacobi(unsigned(A.indptr), unsigned(A.indices), A.data, diag_pos, b, x, rtol, maxiter)
         return x, int(it), float(res)
     if preconditioner in ("ssor", "dic", "mic"):
+        if rows is not None and pos is not None:
+            pos = pos[rows]
         m = A.shape[0]
         bounds = np.array([0, 0, m, m], np.int64)
         if not REORDER or m < 2:
@@ -1046,7 +1053,7 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
     if preconditioner == "multigrid":
         from .multigrid import Hierarchy
 
-        H = Hierarchy(A, pos, spacing, diagonal=diag_pos if partitioned else None)
+        H = Hierarchy(A, pos, spacing, diagonal=diag_pos if partitioned else None, rows=rows)
         it, res = H.pcg(A, b, x, rtol, maxiter)
         return x, int(it), float(res)
     if preconditioner == "amg":

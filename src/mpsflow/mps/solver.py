@@ -175,9 +175,9 @@ class MPSSimulation(ParticleSimulation):
         self.timers["ppe_assembly"] += _time.perf_counter() - t
         t = _time.perf_counter()
         x, it, res = self._without_breakdown(solve_spd, "pressure solve", A,
-                                             diag_pos, b, x0[unknown_mask], s.tolerance, s.max_iterations,
-                                             self.preconditioner_for(diag_add, coef, m), pos=pos[unknown_mask],
-                                             spacing=self.l0, partitioned=True)
+                                             diag_pos, b, x0, s.tolerance, s.max_iterations,
+                                             self.preconditioner_for(diag_add, coef, m), pos=pos,
+                                             spacing=self.l0, partitioned=True, rows=unknown_mask)
         self.timers["ppe_solve"] += _time.perf_counter() - t
         if not res <= s.tolerance * 10:  # also catches NaN
             raise SimulationError(
