@@ -60,3 +60,27 @@ def test_least_squares_real_pressure_is_the_taylor_green_pressure():
     assert l1(sim.pressure[f]) < 0.15  # measured 0.098 (l0 = 0.04, t = 0.058)
     assert l1(sim.pressure[f]) < 1.1 * l1(sim.pressure_temporal[f])
     assert sim.stats["real_pressure_iterations"][-1] < 200
+
+
+def test_gradient_rows_sized_by_the_neighbour_count_hold_every_entry():
+    """G's rows sized by the particles within re_n (number_density_and_count) instead of the short
+    list: every row fits its room, and the matrix is entry for entry the one with the list's room
+    (its products the same bits), on a dam break after the flow has disordered the particles."""
+    QUIET = {"output.progress": False, "output.animation": False, "output.plot": False, "output.vtu": False}
+    sim = make_simulation(mpsflow.load_case("dam_break_2d", QUIET))
+    for _ in range(120):
+        sim.step(sim.stable_dt())
+    pos = sim.pos
+    n, cnt = mpsflow.mps.operators.number_density_and_count(pos, *sim._near(pos), sim.re_n, sim.period)
+    surface = sim.detect_surface(pos, n)
+    _, unknown, m = sim.number_unknowns(surface)
+    tight = sim.gradient_matrix(pos, unknown, m, surface, cnt)
+    loose = sim.gradient_matrix(pos, unknown, m, surface)
+    assert np.all(tight.stop <= tight.start[1:]) and tight.start[-1] < 0.8 * loose.start[-1]
+    lens = (tight.stop - tight.start[:-1]).astype(np.int64)
+    assert np.array_equal(lens, (loose.stop - loose.start[:-1]).astype(np.int64))
+    assert (cnt[sim.fluid] + 1 - lens).min() >= 0
+    x = np.random.default_rng(1).standard_normal(m)
+    assert np.array_equal(tight @ x, loose @ x)
+    y = np.random.default_rng(2).standard_normal((int(sim.fluid.sum()), sim.dim))
+    assert np.array_equal(tight.rmatvec(y), loose.rmatvec(y))

@@ -411,13 +411,15 @@ class MPSSimulation(ParticleSimulation):
         reference is ``poisson_start`` instead of ``p_ref`` (the rest start)."""
         s = self.case.solver
         t = _time.perf_counter()
+        kept = self._count_at  # the neighbour counts at pos, before detect_surface lets them go
+        count = kept[2] if kept is not None and kept[0] is pos and kept[1] is n_new else None
         surface = self.detect_surface(pos, n_new)
         unknown_mask, unknown, m = self.number_unknowns(surface)
         target = -(self.rho0 / dt) * dv[self.fluid]
         if start == "poisson":
             x_ref, G = self.poisson_start(pos, dt, n_new, target, unknown, m, surface)
         else:
-            G = self.gradient_matrix(pos, unknown, m, surface)
+            G = self.gradient_matrix(pos, unknown, m, surface, count)
             x_ref = p_ref[unknown_mask]
         anchor = s.real_pressure_anchor if anchor is None else anchor
         norms2 = G.column_norms2()  # the CG's Jacobi diagonal less damp2, and the anchor's scale
@@ -443,15 +445,21 @@ class MPSSimulation(ParticleSimulation):
         self.timers["real_pressure_solve"] = self.timers.get("real_pressure_solve", 0.0) + _time.perf_counter() - t
         return p, surface
 
-    def gradient_matrix(self, pos, unknown, m, surface):
+    def gradient_matrix(self, pos, unknown, m, surface, count=None):
         """The velocity correction's gradient model over the pressure unknowns at ``pos``, one
         dim-vector row per fluid particle (a ``ppe.BlockRows``): renormalised off the free-surface
         layer with ``gradient = "renormalised_interior"``, plain eq 19 elsewhere (the P^ floor is
-        not linear)."""
+        not linear). ``count``: the particles within re_n of each particle at ``pos``
+        (``number_density_and_count``): with re_g <= re_n, row i has room for count[i] entries and
+        its diagonal instead of its whole short neighbour list (2D 1.6x, 3D 2.6x the entries). A
+        row's entries are its neighbours at 0 < r < re_g (w(r) != 0, r = sqrt(r2)), and in binary
+        floating point sqrt(r2) < re exactly when r2 < re^2 (sqrt(re (x) re) = re), the count's
+        test: the room is never short."""
         ptr, end, idx = self._near()
         rows = np.flatnonzero(self.fluid)
         start = np.zeros(len(rows) + 1, np.int64)
-        np.cumsum((end[rows] - ptr[rows]).astype(np.int64) + 1, out=start[1:])
+        room = count[rows] if count is not None and self.re_g <= self.re_n else end[rows] - ptr[rows]
+        np.cumsum(room.astype(np.int64) + 1, out=start[1:])
         if self.case.solver.gradient == "renormalised_interior":
             renorm = self.fluid & ~op.near_mask(pos, ptr, end, idx, self.re_g, surface, self.fluid, self.period,
                                                   self.nlist.active)
