@@ -54,7 +54,6 @@ SIZES_3D = [("3D 30k", 0.84, 30, 6), ("3D 100k", 0.565, 12, 0), ("3D 300k", 0.39
 COLD_STEPS = 3
 # a row whose timed loop compiled more than this (s) is measured again on the now warm cache
 JIT_RERUN_S = 0.05
-QUIET = {"output.progress": False, "output.animation": False, "output.plot": False, "output.vtu": False}
 
 
 def _rss_mb() -> float:
@@ -95,6 +94,7 @@ def measure(case_name: str, factor: float, steps: int) -> dict:
     later) compiles inside the loop on a cold cache, and the caller then measures again."""
     t_start = time.perf_counter()
     from . import load_case
+    from .case import QUIET_OUTPUT as QUIET
     from .runner import make_simulation
 
     base_mb = _rss_mb()

@@ -393,6 +393,9 @@ class Case(_Section):
 
 
 FLUID_PROBES = ("pressure", "height", "front", "max_speed", "kinetic_energy")
+# the overrides of a run kept in memory (benches, studies, the warm-up): no progress bar, movie,
+# plots or frames
+QUIET_OUTPUT = {"output.progress": False, "output.animation": False, "output.plot": False, "output.vtu": False}
 
 
 # ----------------------------------------------------------------------------- loading

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import time
 
-QUIET = {"output.progress": False, "output.animation": False, "output.plot": False, "output.vtu": False}
-
 # (label, case, overrides, steps): enough steps for every kernel of the run's path to be called
 # (the real pressure's divergence first runs on the second step, the state form's pressure update
 # after the first); 3D and the shells are their own kernels' specialisations
@@ -29,6 +27,7 @@ DEFAULT = ("mps",)
 def warm(methods=DEFAULT, say=print) -> float:
     """Run the warm-up cases of ``methods`` (keys of ``WARMUPS``); returns the seconds taken."""
     from . import load_case
+    from .case import QUIET_OUTPUT as QUIET
     from .runner import make_simulation
 
     unknown = [m for m in methods if m not in WARMUPS]

@@ -271,13 +271,17 @@ class MPSSimulation(ParticleSimulation):
         self._count_at = (pos, n, cnt)
         return n
 
+    def _kept_count(self, pos, n):
+        """The neighbour count within re_n that ``number_density_at`` made with ``n`` at ``pos``,
+        or None."""
+        kept = self._count_at
+        return kept[2] if kept is not None and kept[0] is pos and kept[1] is n else None
+
     def _neighbor_count(self, pos, n_star):
         """The neighbour count within re_n at ``pos``: the one ``number_density_at`` made with
         ``n_star`` there, or a fresh pass."""
-        kept = self._count_at
-        if kept is not None and kept[0] is pos and kept[1] is n_star:
-            return kept[2]
-        return op.neighbor_count(pos, *self._near(), self.re_n, self.period)
+        cnt = self._kept_count(pos, n_star)
+        return op.neighbor_count(pos, *self._near(), self.re_n, self.period) if cnt is None else cnt
 
     def detect_surface(self, pos, n_star):
         """Free-surface particles (Dirichlet P = 0, the boundary condition of eq 41): n* < beta n0
@@ -411,8 +415,7 @@ class MPSSimulation(ParticleSimulation):
         reference is ``poisson_start`` instead of ``p_ref`` (the rest start)."""
         s = self.case.solver
         t = _time.perf_counter()
-        kept = self._count_at  # the neighbour counts at pos, before detect_surface lets them go
-        count = kept[2] if kept is not None and kept[0] is pos and kept[1] is n_new else None
+        count = self._kept_count(pos, n_new)  # taken before detect_surface lets it go
         surface = self.detect_surface(pos, n_new)
         unknown_mask, unknown, m = self.number_unknowns(surface)
         target = -(self.rho0 / dt) * dv[self.fluid]

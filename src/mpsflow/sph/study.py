@@ -27,12 +27,12 @@ import numpy as np
 
 from .. import load_case, run, validation
 from ..studies.pressure import COMPARE_L0  # the one spacing both studies compare Lobovsky at
+from ..case import QUIET_OUTPUT as QUIET
 from ..case import builtin_cases
 from ..errors import CaseError, SimulationError
 from ..validation import front_errors, martin_moyce_front, read_csv
 
 BEGIN, END = "<!-- study:begin -->", "<!-- study:end -->"
-QUIET = {"output.progress": False, "output.animation": False, "output.vtu": False, "output.plot": False}
 METHODS = ("mps", "wcsph")
 LOBOVSKY = "dam_break_lobovsky_2d"
 L_MM = 0.146  # dam_break_2d column width (Martin & Moyce's a)
