@@ -19,6 +19,7 @@ computed (``lo = (n * c) // CHUNKS``) runs as ``range(np.uint64(lo), np.uint64(h
 not know such a start is non-negative, and tests every access through the loop variable.
 """
 
+import numba as nb
 import numpy as np
 
 PARALLEL = {"prange": True, "fusion": False, "comprehension": False, "setitem": False, "reduction": False,
@@ -33,3 +34,25 @@ def unsigned(a: np.ndarray) -> np.ndarray:
 # an unsigned 1 for positions read from unsigned views: ``k += ONE`` keeps k unsigned (uint64 plus a
 # plain int is a float64 in numba, which cannot index)
 ONE = np.uint64(1)
+
+CHUNKS = 256  # blocks of particles per parallel loop, in every method (enough to balance 16 threads)
+SPREAD = 101  # odd: c -> SPREAD c mod CHUNKS is a permutation of the blocks
+
+
+@nb.njit(cache=True, inline="always")
+def chunk_count(n):
+    """Number of blocks the parallel kernels cut ``n`` particles into: scratch arrays are
+    allocated once per block instead of once per particle (a heap allocation costs about
+    as much as a particle's whole neighbour loop)."""
+    return max(1, min(n, CHUNKS))
+
+
+@nb.njit(cache=True, inline="always")
+def chunk_range(c, n, nc):
+    """Particles lo..hi-1 of the c-th iteration of a chunked parallel loop: block
+    (SPREAD c) mod nc, so that each thread's contiguous run of iterations takes blocks spread
+    over the whole particle range. The fluid is numbered first, and a kernel over the fluid
+    alone would otherwise give all its work to the first thread (dam_break_3d: 31 k fluid among
+    111 k particles)."""
+    b = (c * SPREAD) % nc if nc == CHUNKS else c
+    return b * n // nc, (b + 1) * n // nc

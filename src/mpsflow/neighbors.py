@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .jit import PARALLEL, unsigned
+from .jit import ONE, PARALLEL, chunk_count, chunk_range, unsigned
 
 
 @nb.njit(cache=True, inline="always")
@@ -114,31 +114,36 @@ def _fill_packed(rows, slot, ptr, idx, short, send):
     slot[i] < 0); with ``short`` the short part first and ``send[i]`` its end (see ``_pack_rows``;
     ``send`` is not touched without it)."""
     n = ptr.shape[0] - 1
+    nc = chunk_count(n)  # spread blocks: the particles without a row (dummies) are numbered last
     if not short:
-        for i in nb.prange(n):
-            p0 = ptr[i]
-            r = max(slot[i], 0)
-            for q in range(ptr[i + 1] - p0):
-                idx[p0 + q] = rows[r, q]
+        for c in nb.prange(nc):
+            first, last = chunk_range(c, n, nc)
+            for i in range(np.uint64(first), np.uint64(last)):
+                p0 = ptr[i]
+                r = max(slot[i], 0)
+                for q in range(ptr[i + ONE] - p0):
+                    idx[p0 + q] = rows[r, q]
         return
-    for i in nb.prange(n):
-        p0 = ptr[i]
-        m = ptr[i + 1] - p0
-        r = max(slot[i], 0)
-        s = 0
-        for q in range(m):
-            s += rows[r, q] < 0
-        a = p0
-        b = p0 + s
-        for q in range(m):
-            j = rows[r, q]
-            if j < 0:
-                idx[a] = -1 - j
-                a += 1
-            else:
-                idx[b] = j
-                b += 1
-        send[i] = p0 + s
+    for c in nb.prange(nc):
+        first, last = chunk_range(c, n, nc)
+        for i in range(np.uint64(first), np.uint64(last)):
+            p0 = ptr[i]
+            m = ptr[i + ONE] - p0
+            r = max(slot[i], 0)
+            s = 0
+            for q in range(m):
+                s += rows[r, q] < 0
+            a = p0
+            b = p0 + s
+            for q in range(m):
+                j = rows[r, q]
+                if j < 0:
+                    idx[a] = -1 - j
+                    a += 1
+                else:
+                    idx[b] = j
+                    b += 1
+            send[i] = p0 + s
 
 
 class NeighborList:
@@ -325,67 +330,72 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
     r1 = reach if dim >= 2 else 0
     # neither a literal False reassigned nor a literal 0 count: each compiled _scan_run once more
     anyper = period.max() > 0.0
-    for k in nb.prange(n):
-        i = np.int64(order[k])
-        if slot[i] < 0:
-            cnt[i] = 0
-            continue
-        row = np.uint64(slot[i])
-        c = cid[i]
-        cl = c % nl
-        c //= nl
-        c1 = c % n1
-        c0 = c // n1
-        fi = full[i]
-        x0 = pos[i, 0]
-        x1 = pos[i, 1] if dim > 1 else 0.0
-        x2 = pos[i, 2] if dim > 2 else 0.0
-        w = np.int64(0)
-        for o0 in range(-r0, r0 + 1):
-            k0 = c0 + o0
-            if p0:
-                k0 %= n0
-            elif k0 < 0 or k0 >= n0:
+    nc = chunk_count(n)
+    # blocks of the cell order spread over it: along the slowest axis the dense fluid column and the
+    # empty tank's walls and dummies lie in different halves (3D 100 k: 1.6 of 2 cores busy without)
+    for b in nb.prange(nc):
+        first, last = chunk_range(b, n, nc)
+        for k in range(np.uint64(first), np.uint64(last)):
+            i = np.int64(order[k])
+            if slot[i] < 0:
+                cnt[i] = 0
                 continue
-            for o1 in range(-r1, r1 + 1):
-                k1 = c1 + o1
-                if p1:
-                    k1 %= n1
-                elif k1 < 0 or k1 >= n1:
+            row = np.uint64(slot[i])
+            c = cid[i]
+            cl = c % nl
+            c //= nl
+            c1 = c % n1
+            c0 = c // n1
+            fi = full[i]
+            x0 = pos[i, 0]
+            x1 = pos[i, 1] if dim > 1 else 0.0
+            x2 = pos[i, 2] if dim > 2 else 0.0
+            w = np.int64(0)
+            for o0 in range(-r0, r0 + 1):
+                k0 = c0 + o0
+                if p0:
+                    k0 %= n0
+                elif k0 < 0 or k0 >= n0:
                     continue
-                base = (k0 * n1 + k1) * nl
-                lo = cl - reach
-                hi = cl + reach
-                # the last axis: one contiguous run of cells, two where a periodic axis wraps
-                a0 = max(lo, 0)
-                a1 = min(hi, nl - 1)
-                b0 = 1
-                b1 = 0
-                if pl:
-                    if lo < 0:
-                        b0 = lo + nl
-                        b1 = nl - 1
-                    elif hi >= nl:
-                        b0 = 0
-                        b1 = hi - nl
-                if fi:
-                    w = _scan_run(ps, order, i, row, x0, x1, x2, start[2 * (base + a0)],
-                                  start[2 * (base + a1 + 1)], dim, anyper, period, r2max, r2short, nbr, cap, w)
-                    if b1 >= b0:
-                        w = _scan_run(ps, order, i, row, x0, x1, x2, start[2 * (base + b0)],
-                                      start[2 * (base + b1 + 1)], dim, anyper, period, r2max, r2short, nbr, cap, w)
-                else:
-                    for cc in range(a0, a1 + 1):
-                        q = 2 * (base + cc)
-                        if start[q + 1] > start[q]:
-                            w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
-                                          r2max, r2short, nbr, cap, w)
-                    for cc in range(b0, b1 + 1):
-                        q = 2 * (base + cc)
-                        if start[q + 1] > start[q]:
-                            w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
-                                          r2max, r2short, nbr, cap, w)
-        cnt[i] = w
+                for o1 in range(-r1, r1 + 1):
+                    k1 = c1 + o1
+                    if p1:
+                        k1 %= n1
+                    elif k1 < 0 or k1 >= n1:
+                        continue
+                    base = (k0 * n1 + k1) * nl
+                    lo = cl - reach
+                    hi = cl + reach
+                    # the last axis: one contiguous run of cells, two where a periodic axis wraps
+                    a0 = max(lo, 0)
+                    a1 = min(hi, nl - 1)
+                    b0 = 1
+                    b1 = 0
+                    if pl:
+                        if lo < 0:
+                            b0 = lo + nl
+                            b1 = nl - 1
+                        elif hi >= nl:
+                            b0 = 0
+                            b1 = hi - nl
+                    if fi:
+                        w = _scan_run(ps, order, i, row, x0, x1, x2, start[2 * (base + a0)],
+                                      start[2 * (base + a1 + 1)], dim, anyper, period, r2max, r2short, nbr, cap, w)
+                        if b1 >= b0:
+                            w = _scan_run(ps, order, i, row, x0, x1, x2, start[2 * (base + b0)],
+                                          start[2 * (base + b1 + 1)], dim, anyper, period, r2max, r2short, nbr, cap, w)
+                    else:
+                        for cc in range(a0, a1 + 1):
+                            q = 2 * (base + cc)
+                            if start[q + 1] > start[q]:
+                                w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
+                                              r2max, r2short, nbr, cap, w)
+                        for cc in range(b0, b1 + 1):
+                            q = 2 * (base + cc)
+                            if start[q + 1] > start[q]:
+                                w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
+                                              r2max, r2short, nbr, cap, w)
+            cnt[i] = w
 
 
 class FixedNeighborList:

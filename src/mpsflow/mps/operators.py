@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import ONE, PARALLEL, unsigned
+from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned  # noqa: F401  CHUNKS for ppe, multigrid
 from ..neighbors import distance2, min_image
 
 
@@ -30,29 +30,6 @@ def weight_r2(r2, re):
     if r2 < re * re:
         return weight(np.sqrt(r2), re)
     return 0.0
-
-
-CHUNKS = 256  # blocks of particles per parallel loop (enough to balance 16 threads)
-SPREAD = 101  # odd: c -> SPREAD c mod CHUNKS is a permutation of the blocks
-
-
-@nb.njit(cache=True, inline="always")
-def chunk_count(n):
-    """Number of blocks the parallel kernels cut ``n`` particles into: scratch arrays are
-    allocated once per block instead of once per particle (a heap allocation costs about
-    as much as a particle's whole neighbour loop)."""
-    return max(1, min(n, CHUNKS))
-
-
-@nb.njit(cache=True, inline="always")
-def chunk_range(c, n, nc):
-    """Particles lo..hi-1 of the c-th iteration of a chunked parallel loop: block
-    (SPREAD c) mod nc, so that each thread's contiguous run of iterations takes blocks spread
-    over the whole particle range. The fluid is numbered first, and a kernel over the fluid
-    alone would otherwise give all its work to the first thread (dam_break_3d: 31 k fluid among
-    111 k particles)."""
-    b = (c * SPREAD) % nc if nc == CHUNKS else c
-    return b * n // nc, (b + 1) * n // nc
 
 
 @nb.njit(cache=True, inline="always")
@@ -163,17 +140,20 @@ def number_density_and_count(pos, ptr, end, idx, re, period):
     n = pos.shape[0]
     out = np.zeros(n)
     cnt = np.zeros(n, np.int64)
-    for i in nb.prange(n):
-        s = 0.0
-        c = 0
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            r2 = distance2(pos, i, j, period)
-            s += weight_r2(r2, re)
-            if 0.0 < r2 < re * re:
-                c += 1
-        out[i] = s
-        cnt[i] = c
+    nc = chunk_count(n)
+    for b in nb.prange(nc):  # spread blocks: the particles without a row (dummies) are numbered last
+        first, last = chunk_range(b, n, nc)
+        for i in range(np.uint64(first), np.uint64(last)):
+            s = 0.0
+            c = 0
+            for q in range(ptr[i], end[i]):
+                j = idx[q]
+                r2 = distance2(pos, i, j, period)
+                s += weight_r2(r2, re)
+                if 0.0 < r2 < re * re:
+                    c += 1
+            out[i] = s
+            cnt[i] = c
     return out, cnt
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..jit import ONE, PARALLEL, unsigned
+from ..jit import ONE, PARALLEL, chunk_count, chunk_range, unsigned
 from ..neighbors import distance2, min_image
 from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
@@ -34,21 +34,24 @@ def _row_counts(pos, ptr, end, idx, re, unknown, period):
     cnt = np.zeros(n, np.int64)
     low = np.zeros(n, np.int64)
     re2 = re * re
-    for i in nb.prange(n):
-        u = unknown[i]
-        if u < 0:
-            continue
-        c = 1
-        lo = 0
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            uj = unknown[j]
-            r2 = distance2(pos, i, j, period)
-            keep = (uj >= 0) & (r2 > 0.0) & (r2 < re2)  # as _fill: w(0) = 0, a coincident pair has no entry
-            c += keep
-            lo += keep & (uj < u)
-        cnt[i] = c
-        low[i] = lo
+    nc = chunk_count(n)
+    for b in nb.prange(nc):  # blocks spread over the particles: the unknowns are not (see chunk_range)
+        first, last = chunk_range(b, n, nc)
+        for i in range(np.uint64(first), np.uint64(last)):
+            u = unknown[i]
+            if u < 0:
+                continue
+            c = 1
+            lo = 0
+            for q in range(ptr[i], end[i]):
+                j = idx[q]
+                uj = unknown[j]
+                r2 = distance2(pos, i, j, period)
+                keep = (uj >= 0) & (r2 > 0.0) & (r2 < re2)  # as _fill: w(0) = 0, a coincident pair has no entry
+                c += keep
+                lo += keep & (uj < u)
+            cnt[i] = c
+            low[i] = lo
     return cnt, low
 
 
@@ -59,41 +62,44 @@ def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, ro
     it] (neighbour order within each part): the multigrid uses them so, without a copy. ``row_start``
     and ``low`` unsigned (the entry positions then need no wraparound test)."""
     n, dim = pos.shape
-    for i in nb.prange(n):
-        u = unknown[i]
-        if u < 0:
-            continue
-        kl = row_start[u]
-        w0 = kl + low[u]
-        diag_pos[u] = w0
-        indices[w0] = u
-        ku = w0 + ONE
-        s = 0.0
-        anch = False
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            uj = unknown[j]
-            if uj < 0 and not dirichlet[j]:
+    nc = chunk_count(n)
+    for b in nb.prange(nc):  # spread blocks, as _row_counts
+        first, last = chunk_range(b, n, nc)
+        for i in range(np.uint64(first), np.uint64(last)):
+            u = unknown[i]
+            if u < 0:
                 continue
-            r2 = distance2(pos, i, j, period)
-            w = weight_r2(r2, re)
-            if w == 0.0:
-                continue
-            c = coef * w
-            s += c
-            if uj >= 0:
-                if uj < u:
-                    indices[kl] = uj
-                    data[kl] = -c
-                    kl += ONE
+            kl = row_start[u]
+            w0 = kl + low[u]
+            diag_pos[u] = w0
+            indices[w0] = u
+            ku = w0 + ONE
+            s = 0.0
+            anch = False
+            for q in range(ptr[i], end[i]):
+                j = idx[q]
+                uj = unknown[j]
+                if uj < 0 and not dirichlet[j]:
+                    continue
+                r2 = distance2(pos, i, j, period)
+                w = weight_r2(r2, re)
+                if w == 0.0:
+                    continue
+                c = coef * w
+                s += c
+                if uj >= 0:
+                    if uj < u:
+                        indices[kl] = uj
+                        data[kl] = -c
+                        kl += ONE
+                    else:
+                        indices[ku] = uj
+                        data[ku] = -c
+                        ku += ONE
                 else:
-                    indices[ku] = uj
-                    data[ku] = -c
-                    ku += ONE
-            else:
-                anch = True
-        data[w0] = s + diag_add
-        anchored[u] = anch
+                    anch = True
+            data[w0] = s + diag_add
+            anchored[u] = anch
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
