@@ -255,12 +255,30 @@ def _dot(a, b):
     return s
 
 
+# CHUNKS row blocks in RUNS runs of consecutive blocks: see _spread_run
+RUNS = 16
+
+
+@nb.njit(cache=True, inline="always")
+def _spread_run(c):
+    """The row block that the c-th iteration of a parallel loop over CHUNKS blocks takes: run
+    c // (CHUNKS / RUNS), permuted as g -> 5 g mod RUNS, and its (c mod CHUNKS / RUNS)-th block. Eq 41's rows
+    are the fluid's long ones first and the walls' short ones last (3D: 95 and ~40 entries), so
+    in block order the second thread had a third less to read (3D 100 k product 0.82-0.84x); runs
+    of 16 blocks keep the prefetchers' streams long at 5 k (single blocks spread as
+    ``chunk_range`` does: 1.16x slower there)."""
+    per = CHUNKS // RUNS
+    return ((c // per) * 5 % RUNS) * per + c % per
+
+
 @nb.njit(cache=True, parallel=PARALLEL)
 def _matvec_dot_blocks(indptr, indices, data, p, q, part):
-    """q = A p (CSR) and part[c] = the sum of p_i q_i over the c-th of CHUNKS fixed row blocks."""
+    """q = A p (CSR) and part[b] = the sum of p_i q_i over the b-th of CHUNKS fixed row blocks, the
+    blocks taken in ``_spread_run`` order (the sums, and their order, the same)."""
     m = q.shape[0]
     for c in nb.prange(CHUNKS):
-        lo, hi = (m * c) // CHUNKS, (m * (c + 1)) // CHUNKS
+        b = _spread_run(c)
+        lo, hi = (m * b) // CHUNKS, (m * (b + 1)) // CHUNKS
         acc = 0.0
         for i in range(np.uint64(lo), np.uint64(hi)):
             s = 0.0
@@ -268,7 +286,7 @@ def _matvec_dot_blocks(indptr, indices, data, p, q, part):
                 s += data[k] * p[indices[k]]
             q[i] = s
             acc += p[i] * s
-        part[c] = acc
+        part[b] = acc
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
