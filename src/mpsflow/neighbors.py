@@ -220,7 +220,7 @@ class NeighborList:
         slot -= 1
         slot[~self.active] = -1
         rows = np.empty((listed, self._cap), np.int32)
-        ps = pos[order]
+        ps = np.take(pos, order, axis=0)  # = pos[order]: numpy's fancy indexing of rows is ~10x slower
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
                        self._full, slot, rows, self._cnt, self.reach, r2s)
@@ -316,7 +316,7 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
     r2max, scanning each stencil row as one contiguous run of the cell-sorted positions; one
     without lists only the ``full`` ones and scans only the full part of each cell (a wall
     particle far from the fluid tests no candidate at all). ``ps`` = pos[order], the positions in
-    cell order (numpy's gather: a parallel copy loop here cost 1.3 s of compile)."""
+    cell order (numpy's ``take``: a parallel copy loop here cost 1.3 s of compile)."""
     n, dim = pos.shape
     cap = nbr.shape[1]
     # axes padded to 3: (a0, a1, last); cell id = (c0 n1 + c1) n_last + c_last
@@ -439,7 +439,7 @@ class FixedNeighborList:
         if self.nbr.shape[0] != n:
             self.nbr = np.empty((n, cap), np.int32)
             self.cnt = np.empty(n, np.int32)
-        ps = pos[order]
+        ps = np.take(pos, order, axis=0)  # = pos[order]: numpy's fancy indexing of rows is ~10x slower
         while True:
             _fill_rows(pos, ps, cid, unsigned(order), unsigned(start), self.ncell, self.periodic, self.period, r2,
                        self.full, self._slot, self.nbr, self.cnt, self.reach, -1.0)

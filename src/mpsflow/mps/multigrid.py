@@ -357,7 +357,7 @@ class Hierarchy:
         ptr, idx, val = a_ptr, A.indices, A.data
         coords = None
         if pos is not None:
-            coords = _cell_coords(np.ascontiguousarray(pos if rows is None else pos[rows], dtype=np.float64),
+            coords = _cell_coords(np.ascontiguousarray(pos if rows is None else pos.compress(rows, axis=0), dtype=np.float64),
                                   cell * (spacing or 1.0))
         ratio = 1
         while True:

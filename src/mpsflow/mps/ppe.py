@@ -1043,7 +1043,7 @@ def solve_spd(A, diag_pos, b, x0, rtol, maxiter, preconditioner="jacobi", pos=No
         return x, int(it), float(res)
     if preconditioner in ("ssor", "dic", "mic"):
         if rows is not None and pos is not None:
-            pos = pos[rows]
+            pos = pos.compress(rows, axis=0)  # = pos[rows], faster (2D boolean indexing)
         m = A.shape[0]
         bounds = np.array([0, 0, m, m], np.int64)
         if not REORDER or m < 2:
