@@ -388,13 +388,13 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
                         for cc in range(a0, a1 + 1):
                             q = 2 * (base + cc)
                             if start[q + 1] > start[q]:
-                                w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
-                                              r2max, r2short, nbr, cap, w)
+                                w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper,
+                                              period, r2max, r2short, nbr, cap, w)
                         for cc in range(b0, b1 + 1):
                             q = 2 * (base + cc)
                             if start[q + 1] > start[q]:
-                                w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper, period,
-                                              r2max, r2short, nbr, cap, w)
+                                w = _scan_run(ps, order, i, row, x0, x1, x2, start[q], start[q + 1], dim, anyper,
+                                              period, r2max, r2short, nbr, cap, w)
             cnt[i] = w
 
 

@@ -35,9 +35,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import ONE, PARALLEL, unsigned
+from ..jit import CHUNKS, ONE, PARALLEL, unsigned
 from ..neighbors import bin_by_cell
-from .operators import CHUNKS
 
 CELL = 2.0  # level-1 cell width in l0
 COARSE_SIZE = 200
@@ -357,8 +356,10 @@ class Hierarchy:
         ptr, idx, val = a_ptr, A.indices, A.data
         coords = None
         if pos is not None:
-            coords = _cell_coords(np.ascontiguousarray(pos if rows is None else pos.compress(rows, axis=0), dtype=np.float64),
+            own = pos if rows is None else pos.compress(rows, axis=0)  # = pos[rows] (2D boolean indexing is slow)
+            coords = _cell_coords(np.ascontiguousarray(own, dtype=np.float64),
                                   cell * (spacing or 1.0))
+            del own  # the copy lives only while the cells are taken
         ratio = 1
         while True:
             ptrs.append(ptr)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned  # noqa: F401  CHUNKS for ppe, multigrid
+from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned
 from ..neighbors import distance2, min_image
 
 

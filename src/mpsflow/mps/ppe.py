@@ -18,9 +18,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..jit import ONE, PARALLEL, chunk_count, chunk_range, unsigned
+from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned
 from ..neighbors import distance2, min_image
-from .operators import (CHUNKS, blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
+from .operators import (blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
 
 
