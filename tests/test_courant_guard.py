@@ -39,7 +39,12 @@ def test_a_breakdown_of_the_pressure_solve_is_a_simulation_error(monkeypatch):
     real = S.solve_spd
 
     def broken(A, diag_pos, b, x0, *a, **k):
-        return real(sp.csr_matrix(A.shape), diag_pos, b, x0, *a, **k)  # the zero matrix: p.Ap = 0
+        # eq 41's pattern with every value zero: p.Ap = 0. The pattern is kept so that the
+        # diagonal at diag_pos exists; an empty matrix made the compiled solver read past its
+        # data, which gave nan on CI's machine instead of the division by zero.
+        Z = A.copy()
+        Z.data[:] = 0.0
+        return real(Z, diag_pos, b, x0, *a, **k)
 
     monkeypatch.setattr(S, "solve_spd", broken)
     with pytest.raises(SimulationError, match="pressure solve broke down"):
