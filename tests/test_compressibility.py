@@ -97,7 +97,7 @@ def test_default_scheme_keeps_the_still_column_in_place():
     p, flagged = [], 0
     for _ in range(500):
         sim.step(1e-3)
-        flagged += int((sim.free_surface & deep).sum())
+        flagged += int((sim.free_surface & deep[sim.ids]).sum())  # deep by particle number (sort_every)
         p.append(_bottom(sim))
     p = np.array(p[200:])
     dy = sim.pos[sim.fluid, 1].mean() / y0 - 1.0

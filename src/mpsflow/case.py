@@ -344,6 +344,9 @@ class Solver(_Section):
     # 3D), mic below, so the shipped dam_break_2d still solves with mic (docs/performance.md)
     preconditioner: Literal["jacobi", "ssor", "dic", "mic", "ic0", "amg", "multigrid", "auto"] = "auto"
     neighbor_skin: float = Field(default=0.4, ge=0, le=2.0)  # Verlet skin, in l0
+    # renumber the fluid particles in the neighbour search's cell order every this many steps
+    # (0: never), so that neighbours stay close in memory as the fluid mixes
+    sort_every: int = Field(default=100, ge=0)
 
 
 class Output(_Section):

@@ -92,6 +92,19 @@ def _bin_into(cid, start, order):
     start[0] = 0
 
 
+def cell_order(pos, lo, hi, width, periodic):
+    """The particles ordered by the cells of a grid ``width`` wide over the box lo..hi (the last
+    axis fastest, ``periodic`` axes wrapped; a stable sort, so a cell's particles keep their order).
+    With ``width`` = l0 a lattice comes back in lattice order. Particles numbered so have their
+    neighbours close in memory, which the kernels' gathers need: a dam break's fluid, numbered as
+    it was generated, mixes as it splashes (2D 20 k after 1 s: the median index gap between
+    neighbours 611 against 100 in cell order; a shuffled fluid made the 3D 100 k step 1.9x slower)."""
+    span = np.asarray(hi, np.float64) - np.asarray(lo, np.float64)
+    ncell = np.maximum((span // width).astype(np.int64), 1)
+    cid = _cell_index(pos, np.asarray(lo, np.float64), ncell / span, ncell, np.asarray(periodic, np.bool_))
+    return np.argsort(cid, kind="stable")
+
+
 def _pack_rows(rows, slot, cnt, short):
     """CSR list (ptr, idx, send) of the fixed-capacity rows ``rows[slot[i], :cnt[i]]``, int32 indices (a
     particle the search gave no row, slot[i] < 0, has cnt 0). With ``short`` each row holds first the
@@ -236,6 +249,10 @@ class NeighborList:
         else:
             self._ref = pos.copy()
         self.builds += 1
+
+    def cell_order(self, pos, width):
+        """``cell_order`` over this list's box and periodic axes."""
+        return cell_order(pos, self.lo, self.hi, width, self.period > 0)
 
     @property
     def full(self):
@@ -449,6 +466,8 @@ class FixedNeighborList:
             self.nbr = np.empty((n, most + most // 4 + 4), np.int32)  # grow and fill again
         self._ref = pos.copy()
         self.builds += 1
+
+    cell_order = NeighborList.cell_order  # the same cells
 
     def due(self, max_disp2: float) -> bool:
         """A rebuild is due: some particle moved more than skin/2 (``max_disp2``: the largest

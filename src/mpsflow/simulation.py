@@ -56,6 +56,10 @@ class ParticleSimulation:
     output_name = "particles"
     # blow-up guard: stop when a fluid particle moves more than this many spacings in one step
     courant_limit = 1.0
+    # the state's per-particle arrays, renumbered together by ``sort_particles`` (a method adds its
+    # own); the kinds are not among them: only the fluid is renumbered, within the fluid's slots
+    particle_fields = ("pos", "vel", "pressure", "ids")
+    sorts = 0  # times the fluid was renumbered in cell order (``sort_particles``)
 
     def __init__(self, case, cutoff: float, period=None, short_cutoff: float | None = None):
         self.case = case
@@ -117,6 +121,48 @@ class ParticleSimulation:
     def note_courant(self, dt: float) -> None:
         v = fastest(self.vel, self.fluid)[0]
         self.max_courant = max(self.max_courant, v * dt / self.l0)
+
+    # ------------------------------------------------------------------ particle order
+    def keep_sorted(self) -> None:
+        """Renumber the fluid in cell order every ``solver.sort_every`` steps (0: never), before the
+        step: the fluid mixes as it moves, and its neighbours' data drift apart in memory (2D 20 k
+        after 1 s of the dam break: 0.85x the step time once sorted; docs/performance.md)."""
+        k = self.case.solver.sort_every
+        if k and self.step_count and self.step_count % k == 0:
+            self.sort_particles()
+
+    def sort_particles(self) -> None:
+        """Renumber the fluid particles in the order of cells l0 wide (``neighbors.cell_order``) among
+        the fluid's own slots, taking every array of ``particle_fields`` along (``ids`` keeps each
+        particle's number for output and messages); walls and dummies do not move and keep theirs.
+        The neighbour list is built again (``renumbered``). The physics is unchanged; sums over
+        neighbours run in another order, so results differ in the last bits."""
+        slots = np.flatnonzero(self.fluid)
+        order = self.nlist.cell_order(self.pos, self.l0)
+        perm = np.arange(self.n)
+        perm[slots] = order.compress(self.fluid[order])  # the fluid in cell order
+        done = {}  # one array under two names (P and P* with the real pressure off) stays one
+        for name in self.particle_fields:
+            a = getattr(self, name)
+            if a is not None:
+                if id(a) not in done:
+                    done[id(a)] = np.take(a, perm, axis=0)
+                setattr(self, name, done[id(a)])
+        self.sorts += 1
+        self.renumbered()
+
+    def renumbered(self) -> None:
+        """What ``sort_particles`` leaves a method to redo: here the neighbour list."""
+        self.nlist.build(self.pos)
+
+    def id_order(self) -> np.ndarray | None:
+        """The state's index of each particle number (``ids`` inverted: particle ``id`` k is at
+        ``id_order()[k]``), None while the state is numbered as built (``ids`` = 0..n-1)."""
+        if not self.sorts:
+            return None
+        at = np.empty_like(self.ids)
+        at[self.ids] = np.arange(self.n)
+        return at
 
     # ------------------------------------------------------------------ probes
     def _probe_setup(self) -> None:
@@ -224,7 +270,12 @@ class ParticleSimulation:
             "id": self.ids.astype(np.int64),
         }
         data.update(self.extra_fields())
-        return {"points": self.wrapped_positions(), "point_data": data}
+        points = self.wrapped_positions()
+        at = self.id_order()
+        if at is not None:  # point k of every frame is particle id k, however the state is numbered
+            points = np.take(points, at, axis=0)
+            data = {k: np.take(v, at, axis=0) for k, v in data.items()}
+        return {"points": points, "point_data": data}
 
     def wrapped_positions(self) -> np.ndarray:
         """Positions with periodic axes wrapped into [tank.min, tank.max) (the state keeps them
@@ -253,4 +304,5 @@ class ParticleSimulation:
 
     def summary(self) -> dict:
         return {"max_courant": self.max_courant, "courant_exceeded": self.courant_exceeded,
-                "neighbor_builds": self.nlist.builds, "wall_reflections": self.walls.count}
+                "neighbor_builds": self.nlist.builds, "wall_reflections": self.walls.count,
+                "particle_sorts": self.sorts}

@@ -26,6 +26,11 @@ REAL_PRESSURE_TOLERANCE = 1e-6  # relative to ||G^T b||, b = -(rho0/tau) V'
 
 
 class MPSSimulation(ParticleSimulation):
+    # with the shared ones: what a step reads from the last (the warm starts P, P*, the state
+    # form's P_e, the surface that seeds the next detection) and what frames show
+    particle_fields = ParticleSimulation.particle_fields + ("number_density", "free_surface", "pressure_temporal",
+                                                            "pressure_elastic")
+
     def __init__(self, case):
         s = case.solver
         l0 = case.particles.spacing
@@ -82,6 +87,11 @@ class MPSSimulation(ParticleSimulation):
             raise CaseError("case key 'solver.bulk_viscosity' = 'sound_speed': solver.compressibility is 0 "
                             "(an infinite sound speed); give a number")
         return alpha, mu_b, float(c)
+
+    def renumbered(self):
+        """After ``sort_particles``: the neighbour list again, and no count kept from the old numbering."""
+        self._count_at = None
+        super().renumbered()
 
     # ------------------------------------------------------------------ pieces of the step
     def _neighbors(self, pos):
@@ -600,6 +610,7 @@ class MPSSimulation(ParticleSimulation):
     # ------------------------------------------------------------------ the step
     def step(self, dt):
         s = self.case.solver
+        self.keep_sorted()
         pos, vel = self.predict(dt)
         ptr, end, idx = self._near(pos)
         t = _time.perf_counter()

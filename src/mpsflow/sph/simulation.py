@@ -86,6 +86,10 @@ def _state_ok(pos, vel, p, rho, fluid, lo, hi, period, tank_lo, tank_hi, tank_hi
 
 
 class WCSPHSimulation(ParticleSimulation):
+    # with the shared ones: the density and its rate, the walls' ghost velocity, the packed state
+    # and the acceleration of the last closing kick
+    particle_fields = ParticleSimulation.particle_fields + ("rho", "inv_rho", "drho", "vwall", "S", "acc")
+
     def __init__(self, case):
         s = case.solver.sph
         l0 = case.particles.spacing
@@ -289,7 +293,16 @@ class WCSPHSimulation(ParticleSimulation):
             return w.vmax
         return float(eq.max_norm(self.vel, self.kind_i8))
 
+    def renumbered(self):
+        """After ``sort_particles``: the fixed-row list again (fluid rows full), and the continuity
+        factors of the fluid rows, which name neighbours by number, taken again from the packed
+        state at the step's start (as after a checkpoint restore)."""
+        self.nlist.build(self.pos, full=self.fluid)
+        self._work.at = None
+        self._work.vmax_at = None
+
     def step(self, dt):
+        self.keep_sorted()
         if self.acc is None:
             self.acceleration()
         if dt > 2.0 * self.h / self.c0 * self.sph.cfl_acoustic and self.case.time.dt != "auto":
