@@ -40,13 +40,22 @@ def _shuffle(sim, seed):
     slots = np.flatnonzero(sim.fluid)
     perm = np.arange(sim.n)
     perm[slots] = np.random.default_rng(seed).permutation(slots)
-    for name in sim.particle_fields:
-        a = getattr(sim, name)
-        if a is not None:
-            setattr(sim, name, a[perm])
-    sim.sorts += 1  # frames by particle number from here on
-    sim.renumbered()
+    sim.renumber(perm)  # counted as a sort: frames by particle number from here on
     return sim
+
+
+def test_a_renumbering_that_moves_a_wall_is_refused():
+    """renumber keeps the kinds in place: a permutation that swaps a fluid and a wall particle, or is
+    not a permutation, is refused with a message naming perm, and the state is left as it was."""
+    sim = _sim("mps", 0)
+    pos = sim.pos.copy()
+    perm = np.arange(sim.n)
+    f, w = np.flatnonzero(sim.fluid)[0], np.flatnonzero(sim.wall)[0]
+    perm[[f, w]] = perm[[w, f]]
+    for bad in (perm, np.zeros(sim.n, np.int64), np.arange(sim.n - 1)):
+        with pytest.raises(ValueError, match="perm"):
+            sim.renumber(bad)
+    assert sim.sorts == 0 and np.array_equal(sim.pos, pos)
 
 
 @pytest.mark.parametrize("method", ["mps", "wcsph"])

@@ -126,7 +126,7 @@ class ParticleSimulation:
     def keep_sorted(self) -> None:
         """Renumber the fluid in cell order every ``solver.sort_every`` steps (0: never), before the
         step: the fluid mixes as it moves, and its neighbours' data drift apart in memory (2D 20 k
-        after 1 s of the dam break: 0.85x the step time once sorted; docs/performance.md)."""
+        after 1 s of the dam break: 0.86x the step time once sorted; docs/performance.md)."""
         k = self.case.solver.sort_every
         if k and self.step_count and self.step_count % k == 0:
             self.sort_particles()
@@ -141,6 +141,21 @@ class ParticleSimulation:
         order = self.nlist.cell_order(self.pos, self.l0)
         perm = np.arange(self.n)
         perm[slots] = order.compress(self.fluid[order])  # the fluid in cell order
+        self.renumber(perm)
+
+    def renumber(self, perm: np.ndarray) -> None:
+        """Renumber the state: the particle now at ``perm[k]`` becomes particle slot k, in every array
+        of ``particle_fields``; then ``renumbered``. ``perm`` is a permutation of 0..n-1 that maps
+        fluid slots onto fluid slots (the kinds stay where they are)."""
+        perm = np.asarray(perm)
+        ok = perm.shape == (self.n,) and np.issubdtype(perm.dtype, np.integer) and (
+            self.n == 0 or (perm.min() >= 0 and perm.max() < self.n))
+        if ok:  # each slot taken once (O(n): this runs every sort_every steps)
+            seen = np.zeros(self.n, np.bool_)
+            seen[perm] = True
+            ok = bool(seen.all()) and np.array_equal(self.fluid[perm], self.fluid)
+        if not ok:
+            raise ValueError(f"perm: not a permutation of the {self.n} particles that keeps the fluid in the fluid's slots")
         done = {}  # one array under two names (P and P* with the real pressure off) stays one
         for name in self.particle_fields:
             a = getattr(self, name)
@@ -152,7 +167,7 @@ class ParticleSimulation:
         self.renumbered()
 
     def renumbered(self) -> None:
-        """What ``sort_particles`` leaves a method to redo: here the neighbour list."""
+        """What ``renumber`` leaves a method to redo: here the neighbour list."""
         self.nlist.build(self.pos)
 
     def id_order(self) -> np.ndarray | None:
