@@ -89,7 +89,7 @@ class MPSSimulation(ParticleSimulation):
         return alpha, mu_b, float(c)
 
     def renumbered(self):
-        """After ``sort_particles``: the neighbour list again, and no count kept from the old numbering."""
+        """After ``renumber``: the neighbour list again, and no count kept from the old numbering."""
         self._count_at = None
         super().renumbered()
 

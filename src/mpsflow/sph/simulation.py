@@ -294,7 +294,7 @@ class WCSPHSimulation(ParticleSimulation):
         return float(eq.max_norm(self.vel, self.kind_i8))
 
     def renumbered(self):
-        """After ``sort_particles``: the fixed-row list again (fluid rows full), and the continuity
+        """After ``renumber``: the fixed-row list again (fluid rows full), and the continuity
         factors of the fluid rows, which name neighbours by number, taken again from the packed
         state at the step's start (as after a checkpoint restore)."""
         self.nlist.build(self.pos, full=self.fluid)
