@@ -56,10 +56,10 @@ class ParticleSimulation:
     output_name = "particles"
     # blow-up guard: stop when a fluid particle moves more than this many spacings in one step
     courant_limit = 1.0
-    # the state's per-particle arrays, renumbered together by ``sort_particles`` (a method adds its
+    # the state's per-particle arrays, renumbered together by ``renumber`` (a method adds its
     # own); the kinds are not among them: only the fluid is renumbered, within the fluid's slots
     particle_fields = ("pos", "vel", "pressure", "ids")
-    sorts = 0  # times the fluid was renumbered in cell order (``sort_particles``)
+    sorts = 0  # times the state was renumbered (``renumber``: by ``sort_particles`` in cell order)
 
     def __init__(self, case, cutoff: float, period=None, short_cutoff: float | None = None):
         self.case = case
