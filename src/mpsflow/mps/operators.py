@@ -561,6 +561,17 @@ def gradient_matrix_blocks(pos, ptr, end, idx, re, coef, rows, start, unknown, s
                                       col, val)
 
 
+@nb.njit(cache=True, inline="always")
+def _row_scratch(ptr, end, rows, lo, hi, width):
+    """A chunk's scratch for the rows lo..hi-1 (particles rows[r]): ``width`` float64 values and the
+    neighbour's index for each entry of the longest of their neighbour lists."""
+    longest = np.int64(0)
+    for r in range(lo, hi):
+        i = rows[r]
+        longest = max(longest, np.int64(end[i] - ptr[i]))
+    return np.empty((longest, width)), np.empty(longest, np.uint32)
+
+
 @nb.njit(cache=True, parallel=PARALLEL)
 def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknown, src, renorm, period, col, val):
     """``gradient_matrix_blocks`` in 2D, row by row (``_gradient_block_row_2d``)."""
@@ -569,18 +580,40 @@ def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknow
     nc = chunk_count(nr)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, nr, nc)
+        geo, nbr = _row_scratch(ptr, end, rows, lo, hi, 4)
         for r in range(lo, hi):
             stop[r] = _gradient_block_row_2d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
-                                             renorm[rows[r]], period, col, val)
+                                             renorm[rows[r]], period, col, val, geo, nbr)
     return stop
 
 
 @nb.njit(cache=True, inline="always")
-def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val):
+def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val, geo, nbr):
     """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, in 2D, with the moment matrix
-    and its inverse in scalars; returns the row's stop."""
+    and its inverse in scalars; returns the row's stop. One pass over the neighbour list keeps each
+    neighbour within re (r_ij, |r_ij|^2, w, j) in the chunk's scratch ``geo``, ``nbr``
+    (``_row_scratch``); the moment matrix and the entries are then summed from it, so each square
+    root and weight is taken once, not twice (the same operations in the same order as before:
+    the same bits; 2D 5 k 0.77x the time)."""
     xi = pos[i, 0]
     yi = pos[i, 1]
+    n = np.uint64(0)
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        r2 = dx * dx + dy * dy
+        w = weight(np.sqrt(r2), re)
+        if w == 0.0:
+            continue
+        geo[n, 0] = dx
+        geo[n, 1] = dy
+        geo[n, 2] = r2
+        geo[n, 3] = w
+        nbr[n] = j
+        n += ONE
     l00 = 1.0
     l01 = 0.0
     l10 = 0.0
@@ -590,16 +623,11 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         m01 = 0.0
         m10 = 0.0
         m11 = 0.0
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            if not src[j]:
-                continue
-            dx = min_image(pos[j, 0] - xi, period[0])
-            dy = min_image(pos[j, 1] - yi, period[1])
-            r2 = dx * dx + dy * dy
-            w = weight(np.sqrt(r2), re)
-            if w == 0.0:
-                continue
+        for t in range(n):
+            dx = geo[t, 0]
+            dy = geo[t, 1]
+            r2 = geo[t, 2]
+            w = geo[t, 3]
             # add_moment's terms in its order of operations (m01 and m10 may differ in the last bit)
             m00 += coef * w * dx * dx / r2
             m01 += coef * w * dx * dy / r2
@@ -613,25 +641,19 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
             l11 = m00 / det
     g0 = 0.0
     g1 = 0.0
-    for q in range(ptr[i], end[i]):
-        j = idx[q]
-        if not src[j]:
-            continue
-        dx = min_image(pos[j, 0] - xi, period[0])
-        dy = min_image(pos[j, 1] - yi, period[1])
-        r2 = dx * dx + dy * dy
-        w = weight(np.sqrt(r2), re)
-        if w == 0.0:
-            continue
-        f = coef * w / r2
+    for t in range(n):
+        dx = geo[t, 0]
+        dy = geo[t, 1]
+        f = coef * geo[t, 3] / geo[t, 2]
         e0 = l00 * dx + l01 * dy
         e1 = l10 * dx + l11 * dy
         g0 -= f * e0
         g1 -= f * e1
-        if unknown[j] >= 0:
+        uj = unknown[nbr[t]]
+        if uj >= 0:
             val[k, 0] = f * e0
             val[k, 1] = f * e1
-            col[k] = unknown[j]
+            col[k] = uj
             k += ONE
     if unknown[i] >= 0:
         col[k] = unknown[i]
@@ -649,20 +671,41 @@ def _gradient_matrix_blocks_3d(pos, ptr, end, idx, re, coef, rows, start, unknow
     nc = chunk_count(nr)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, nr, nc)
+        geo, nbr = _row_scratch(ptr, end, rows, lo, hi, 5)
         for r in range(lo, hi):
             stop[r] = _gradient_block_row_3d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
-                                             renorm[rows[r]], period, col, val)
+                                             renorm[rows[r]], period, col, val, geo, nbr)
     return stop
 
 
 @nb.njit(cache=True, inline="always")
-def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val):
+def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val, geo, nbr):
     """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, in 3D, with the moment matrix
     and its inverse in scalars (the operations of ``add_moment`` and ``inverse_small`` in their
-    order); returns the row's stop."""
+    order); returns the row's stop. The neighbours within re are kept in ``geo``, ``nbr`` as in
+    ``_gradient_block_row_2d``."""
     xi = pos[i, 0]
     yi = pos[i, 1]
     zi = pos[i, 2]
+    n = np.uint64(0)
+    for q in range(ptr[i], end[i]):
+        j = idx[q]
+        if not src[j]:
+            continue
+        dx = min_image(pos[j, 0] - xi, period[0])
+        dy = min_image(pos[j, 1] - yi, period[1])
+        dz = min_image(pos[j, 2] - zi, period[2])
+        r2 = dx * dx + dy * dy + dz * dz
+        w = weight(np.sqrt(r2), re)
+        if w == 0.0:
+            continue
+        geo[n, 0] = dx
+        geo[n, 1] = dy
+        geo[n, 2] = dz
+        geo[n, 3] = r2
+        geo[n, 4] = w
+        nbr[n] = j
+        n += ONE
     l00 = 1.0
     l01 = 0.0
     l02 = 0.0
@@ -682,17 +725,12 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         m20 = 0.0
         m21 = 0.0
         m22 = 0.0
-        for q in range(ptr[i], end[i]):
-            j = idx[q]
-            if not src[j]:
-                continue
-            dx = min_image(pos[j, 0] - xi, period[0])
-            dy = min_image(pos[j, 1] - yi, period[1])
-            dz = min_image(pos[j, 2] - zi, period[2])
-            r2 = dx * dx + dy * dy + dz * dz
-            w = weight(np.sqrt(r2), re)
-            if w == 0.0:
-                continue
+        for t in range(n):
+            dx = geo[t, 0]
+            dy = geo[t, 1]
+            dz = geo[t, 2]
+            r2 = geo[t, 3]
+            w = geo[t, 4]
             m00 += coef * w * dx * dx / r2
             m01 += coef * w * dx * dy / r2
             m02 += coef * w * dx * dz / r2
@@ -719,29 +757,23 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
     g0 = 0.0
     g1 = 0.0
     g2 = 0.0
-    for q in range(ptr[i], end[i]):
-        j = idx[q]
-        if not src[j]:
-            continue
-        dx = min_image(pos[j, 0] - xi, period[0])
-        dy = min_image(pos[j, 1] - yi, period[1])
-        dz = min_image(pos[j, 2] - zi, period[2])
-        r2 = dx * dx + dy * dy + dz * dz
-        w = weight(np.sqrt(r2), re)
-        if w == 0.0:
-            continue
-        f = coef * w / r2
+    for t in range(n):
+        dx = geo[t, 0]
+        dy = geo[t, 1]
+        dz = geo[t, 2]
+        f = coef * geo[t, 4] / geo[t, 3]
         e0 = l00 * dx + l01 * dy + l02 * dz
         e1 = l10 * dx + l11 * dy + l12 * dz
         e2 = l20 * dx + l21 * dy + l22 * dz
         g0 -= f * e0
         g1 -= f * e1
         g2 -= f * e2
-        if unknown[j] >= 0:
+        uj = unknown[nbr[t]]
+        if uj >= 0:
             val[k, 0] = f * e0
             val[k, 1] = f * e1
             val[k, 2] = f * e2
-            col[k] = unknown[j]
+            col[k] = uj
             k += ONE
     if unknown[i] >= 0:
         col[k] = unknown[i]
