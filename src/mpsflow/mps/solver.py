@@ -52,6 +52,7 @@ class MPSSimulation(ParticleSimulation):
         r = np.sqrt((np.stack(np.meshgrid(*([g] * d), indexing="ij"), -1).reshape(-1, d) ** 2).sum(1))
         self.count0 = int(((r > 0) & (r < s.re_number_density)).sum())
         self._count_at = None
+        self._div_at = None  # the source's divergence taken with n* (number_density_at)
         self.number_density = op.number_density(self.pos, *self.nlist.short, self.re_n, self.period)
         self.free_surface = np.zeros(self.n, bool)
         self.pressure_temporal = np.zeros(self.n)
@@ -91,6 +92,7 @@ class MPSSimulation(ParticleSimulation):
     def renumbered(self):
         """After ``renumber``: the neighbour list again, and no count kept from the old numbering."""
         self._count_at = None
+        self._div_at = None
         super().renumbered()
 
     # ------------------------------------------------------------------ pieces of the step
@@ -273,13 +275,34 @@ class MPSSimulation(ParticleSimulation):
         pe[surface | (p <= 0.0)] = 0.0
         self.pressure_elastic = pe
 
-    def number_density_at(self, pos, ptr, end, idx):
+    def number_density_at(self, pos, ptr, end, idx, vel=None):
         """The number density n at ``pos`` (all kinds, within re_n), with the neighbour count at
         the same positions kept for ``detect_surface`` (one pass for both: the step and the real
-        pressure each test the surface where they took n)."""
-        n, cnt = op.number_density_and_count(pos, ptr, end, idx, self.re_n, self.period)
+        pressure each test the surface where they took n). With ``vel`` (the step's V* at U*), where
+        ``source`` will take the divergence of vel there (``source = "mixed"`` with the plain
+        divergence), that divergence too, in the same pass, kept for ``source``."""
+        self._div_at = None
+        if vel is not None and self._source_divergence() == "plain":
+            u = self._fluid_velocity(vel)
+            cp = self._carries_pressure
+            n, cnt, div = op.number_density_count_and_divergence(pos, ptr, end, idx, self.re_n, u, self.re_g,
+                                                                 self.grad_coef, cp, cp, self.period)
+            self._div_at = (pos, vel, div)
+        else:
+            n, cnt = op.number_density_and_count(pos, ptr, end, idx, self.re_n, self.period)
         self._count_at = (pos, n, cnt)
         return n
+
+    def _source_divergence(self):
+        """The divergence model ``source`` takes of V* ("plain" or "renormalised"), or None if it
+        takes none."""
+        return self.case.solver.divergence if self.case.solver.source == "mixed" else None
+
+    def _fluid_velocity(self, vel):
+        """vel on the fluid, 0 on the walls and dummies (the source's divergence of V*)."""
+        v = vel.copy()
+        v[~self.fluid] = 0.0
+        return v
 
     def _kept_count(self, pos, n):
         """The neighbour count within re_n that ``number_density_at`` made with ``n`` at ``pos``,
@@ -345,9 +368,11 @@ class MPSSimulation(ParticleSimulation):
             return s.relaxation * err
         if s.source == "deformation":
             return (self.density_from_deformation(pos) - self.rho0) + s.mixed_relaxation * err
-        v = vel.copy()
-        v[~self.fluid] = 0.0
-        div = self.divergence(pos, v)
+        kept, self._div_at = self._div_at, None  # used once, as _count_at
+        if kept is not None and kept[0] is pos and kept[1] is vel:
+            div = kept[2]  # taken with n* (number_density_at)
+        else:
+            div = self.divergence(pos, self._fluid_velocity(vel))
         if s.compressibility_form == "state":
             # alpha rho0 (P[n+1] - P[n]) = -tau rho0 div V[n+1]: P[n]'s part to the right side; the
             # drift term relaxes the density towards its equation-of-state value rho0 (1 + alpha P[n])
@@ -624,7 +649,7 @@ class MPSSimulation(ParticleSimulation):
             self.stabilize(pos, vel, dt, ptr, end, idx)
             self.walls.apply(pos, vel, self.fluid)
             ptr, end, idx = self._near(pos)
-        n_star = self.number_density_at(pos, ptr, end, idx)
+        n_star = self.number_density_at(pos, ptr, end, idx, vel)
         self.timers["operators"] += _time.perf_counter() - t
         if s.compressibility_form == "state" and s.compressibility_start == "rest" and self.step_count == 0:
             p, surface = self.rest_pressure(pos, vel, dt, n_star)
