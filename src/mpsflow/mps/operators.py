@@ -643,7 +643,7 @@ def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknow
     nc = chunk_count(nr)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, nr, nc)
-        geo, nbr = _row_scratch(ptr, end, rows, lo, hi, 4)
+        geo, nbr = _row_scratch(ptr, end, rows, lo, hi, 3)
         for r in range(lo, hi):
             stop[r] = _gradient_block_row_2d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
                                              renorm[rows[r]], period, col, val, geo, nbr)
@@ -654,10 +654,10 @@ def _gradient_matrix_blocks_2d(pos, ptr, end, idx, re, coef, rows, start, unknow
 def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val, geo, nbr):
     """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, in 2D, with the moment matrix
     and its inverse in scalars; returns the row's stop. One pass over the neighbour list keeps each
-    neighbour within re (r_ij, |r_ij|^2, w, j) in the chunk's scratch ``geo``, ``nbr``
-    (``_row_scratch``); the moment matrix and the entries are then summed from it, so each square
-    root and weight is taken once, not twice (the same operations in the same order as before:
-    the same bits; 2D 5 k 0.77x the time)."""
+    neighbour within re (r_ij, f = coef w / |r_ij|^2, j) in the chunk's scratch ``geo``, ``nbr``
+    (``_row_scratch``); the moment matrix (its upper triangle: it is symmetric) and the entries are
+    then summed from it, so each square root, weight and division is taken once a neighbour, not
+    twice (2D 5 k: 0.77x the time with the same bits) or seven times (0.6x)."""
     xi = pos[i, 0]
     yi = pos[i, 1]
     n = np.uint64(0)
@@ -673,8 +673,7 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
             continue
         geo[n, 0] = dx
         geo[n, 1] = dy
-        geo[n, 2] = r2
-        geo[n, 3] = w
+        geo[n, 2] = coef * w / r2
         nbr[n] = j
         n += ONE
     l00 = 1.0
@@ -684,18 +683,15 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
     if renorm:
         m00 = 0.0
         m01 = 0.0
-        m10 = 0.0
         m11 = 0.0
         for t in range(n):
             dx = geo[t, 0]
             dy = geo[t, 1]
-            r2 = geo[t, 2]
-            w = geo[t, 3]
-            # add_moment's terms in its order of operations (m01 and m10 may differ in the last bit)
-            m00 += coef * w * dx * dx / r2
-            m01 += coef * w * dx * dy / r2
-            m10 += coef * w * dy * dx / r2
-            m11 += coef * w * dy * dy / r2
+            f = geo[t, 2]
+            m00 += f * dx * dx
+            m01 += f * dx * dy
+            m11 += f * dy * dy
+        m10 = m01
         det = m00 * m11 - m01 * m10
         if det > 1e-3:  # as inverse_small: the identity where the moment matrix is near singular
             l00 = m11 / det
@@ -707,7 +703,7 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
     for t in range(n):
         dx = geo[t, 0]
         dy = geo[t, 1]
-        f = coef * geo[t, 3] / geo[t, 2]
+        f = geo[t, 2]
         e0 = l00 * dx + l01 * dy
         e1 = l10 * dx + l11 * dy
         g0 -= f * e0
@@ -734,7 +730,7 @@ def _gradient_matrix_blocks_3d(pos, ptr, end, idx, re, coef, rows, start, unknow
     nc = chunk_count(nr)
     for c in nb.prange(nc):
         lo, hi = chunk_range(c, nr, nc)
-        geo, nbr = _row_scratch(ptr, end, rows, lo, hi, 5)
+        geo, nbr = _row_scratch(ptr, end, rows, lo, hi, 4)
         for r in range(lo, hi):
             stop[r] = _gradient_block_row_3d(pos, ptr, end, idx, re, coef, rows[r], start[r], unknown, src,
                                              renorm[rows[r]], period, col, val, geo, nbr)
@@ -744,9 +740,9 @@ def _gradient_matrix_blocks_3d(pos, ptr, end, idx, re, coef, rows, start, unknow
 @nb.njit(cache=True, inline="always")
 def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, renorm, period, col, val, geo, nbr):
     """Row r (particle i) of ``gradient_matrix_blocks`` from entry k on, in 3D, with the moment matrix
-    and its inverse in scalars (the operations of ``add_moment`` and ``inverse_small`` in their
-    order); returns the row's stop. The neighbours within re are kept in ``geo``, ``nbr`` as in
-    ``_gradient_block_row_2d``."""
+    and its inverse in scalars (the inverse as ``inverse_small``'s); returns the row's stop. The
+    neighbours within re are kept in ``geo``, ``nbr`` as in ``_gradient_block_row_2d`` (3D 100 k:
+    0.69x the time with the same bits, before the divisions were made one)."""
     xi = pos[i, 0]
     yi = pos[i, 1]
     zi = pos[i, 2]
@@ -765,8 +761,7 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         geo[n, 0] = dx
         geo[n, 1] = dy
         geo[n, 2] = dz
-        geo[n, 3] = r2
-        geo[n, 4] = w
+        geo[n, 3] = coef * w / r2
         nbr[n] = j
         n += ONE
     l00 = 1.0
@@ -782,27 +777,23 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         m00 = 0.0
         m01 = 0.0
         m02 = 0.0
-        m10 = 0.0
         m11 = 0.0
         m12 = 0.0
-        m20 = 0.0
-        m21 = 0.0
         m22 = 0.0
         for t in range(n):
             dx = geo[t, 0]
             dy = geo[t, 1]
             dz = geo[t, 2]
-            r2 = geo[t, 3]
-            w = geo[t, 4]
-            m00 += coef * w * dx * dx / r2
-            m01 += coef * w * dx * dy / r2
-            m02 += coef * w * dx * dz / r2
-            m10 += coef * w * dy * dx / r2
-            m11 += coef * w * dy * dy / r2
-            m12 += coef * w * dy * dz / r2
-            m20 += coef * w * dz * dx / r2
-            m21 += coef * w * dz * dy / r2
-            m22 += coef * w * dz * dz / r2
+            f = geo[t, 3]
+            m00 += f * dx * dx
+            m01 += f * dx * dy
+            m02 += f * dx * dz
+            m11 += f * dy * dy
+            m12 += f * dy * dz
+            m22 += f * dz * dz
+        m10 = m01
+        m20 = m02
+        m21 = m12
         c00 = m11 * m22 - m12 * m21
         c01 = m12 * m20 - m10 * m22
         c02 = m10 * m21 - m11 * m20
@@ -824,7 +815,7 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         dx = geo[t, 0]
         dy = geo[t, 1]
         dz = geo[t, 2]
-        f = coef * geo[t, 4] / geo[t, 3]
+        f = geo[t, 3]
         e0 = l00 * dx + l01 * dy + l02 * dz
         e1 = l10 * dx + l11 * dy + l12 * dz
         e2 = l20 * dx + l21 * dy + l22 * dz
@@ -1162,15 +1153,14 @@ def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
 
 @nb.njit(cache=True, inline="always")
 def _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period, i, out):
-    """Row i of ``gradient_renormalised`` in 2D, its sums and the moment matrix held in scalars
-    (the same operations in the same order: bitwise the same values)."""
+    """Row i of ``gradient_renormalised`` in 2D, its sums and the moment matrix held in scalars, one
+    division a neighbour (instead of five) and the moment matrix's upper triangle."""
     xi = pos[i, 0]
     yi = pos[i, 1]
     g0 = 0.0
     g1 = 0.0
     m00 = 0.0
     m01 = 0.0
-    m10 = 0.0
     m11 = 0.0
     for q in range(ptr[i], end[i]):
         j = idx[q]
@@ -1182,13 +1172,15 @@ def _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period
         w = weight_r2(r2, re)
         if w == 0.0:
             continue
-        f = (phi[j] - phi[i]) * w / r2
+        t = w / r2  # one division a neighbour
+        f = (phi[j] - phi[i]) * t
         g0 += f * dx
         g1 += f * dy
-        m00 += coef * w * dx * dx / r2  # add_moment's terms, in its order of operations
-        m01 += coef * w * dx * dy / r2
-        m10 += coef * w * dy * dx / r2
-        m11 += coef * w * dy * dy / r2
+        t *= coef
+        m00 += t * dx * dx  # the moment matrix's upper triangle (it is symmetric)
+        m01 += t * dx * dy
+        m11 += t * dy * dy
+    m10 = m01
     det = m00 * m11 - m01 * m10
     if det > 1e-3:  # inverse_small's test
         out[i, 0] = coef * ((m11 / det) * g0 + (-m01 / det) * g1)
@@ -1242,9 +1234,9 @@ def _gradient_renormalised_3d(pos, phi, ptr, end, idx, re, coef, src, dst, perio
 @nb.njit(cache=True, inline="always")
 def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period, i, out):
     """Row i of ``gradient_renormalised`` in 3D, its sums, the moment matrix and its inverse held in
-    scalars (``add_moment``'s and ``inverse_small``'s operations in their order). Written out it
-    took 0.6-0.8x the time of loops over the axes with scratch arrays (3D 100 k, sixteenth
-    session), the same bits."""
+    scalars (the inverse as ``inverse_small``'s). Written out it took 0.6-0.8x the time of loops
+    over the axes with scratch arrays (3D 100 k, sixteenth session, the same bits); one division a
+    neighbour instead of ten, and the moment matrix's upper triangle: 0.66x (3D 100 k, twenty-third)."""
     xi = pos[i, 0]
     yi = pos[i, 1]
     zi = pos[i, 2]
@@ -1254,11 +1246,8 @@ def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period
     m00 = 0.0
     m01 = 0.0
     m02 = 0.0
-    m10 = 0.0
     m11 = 0.0
     m12 = 0.0
-    m20 = 0.0
-    m21 = 0.0
     m22 = 0.0
     for q in range(ptr[i], end[i]):
         j = idx[q]
@@ -1271,19 +1260,21 @@ def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period
         w = weight_r2(r2, re)
         if w == 0.0:
             continue
-        f = (phi[j] - phi[i]) * w / r2
+        t = w / r2  # one division a neighbour
+        f = (phi[j] - phi[i]) * t
         g0 += f * dx
         g1 += f * dy
         g2 += f * dz
-        m00 += coef * w * dx * dx / r2
-        m01 += coef * w * dx * dy / r2
-        m02 += coef * w * dx * dz / r2
-        m10 += coef * w * dy * dx / r2
-        m11 += coef * w * dy * dy / r2
-        m12 += coef * w * dy * dz / r2
-        m20 += coef * w * dz * dx / r2
-        m21 += coef * w * dz * dy / r2
-        m22 += coef * w * dz * dz / r2
+        t *= coef
+        m00 += t * dx * dx  # the moment matrix's upper triangle (it is symmetric)
+        m01 += t * dx * dy
+        m02 += t * dx * dz
+        m11 += t * dy * dy
+        m12 += t * dy * dz
+        m22 += t * dz * dz
+    m10 = m01
+    m20 = m02
+    m21 = m12
     c00 = m11 * m22 - m12 * m21
     c01 = m12 * m20 - m10 * m22
     c02 = m10 * m21 - m11 * m20
