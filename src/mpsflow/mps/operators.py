@@ -993,18 +993,36 @@ def blocks_apply_transpose(col, val, start, stop, y, buf):
 def _normal_rows(col, val, start, stop, x, lo, hi, bt):
     """bt[col[k]] += val[k, :] . (G x)_r over the rows lo..hi-1 and their entries k: the scatter of
     ``blocks_normal_apply``, with (G x)_r held in scalars (2D and 3D written out: a dim-vector
-    made per chunk and indexed in the loop cost 2.3x the time of the whole product)."""
+    made per chunk and indexed in the loop cost 2.3x the time of the whole product). In 2D (G x)_r
+    is summed as two partial sums, the row's even and its odd entries, so that two chains of
+    additions run side by side (one chain waited on each addition's latency: 2D 5 k 0.85x the
+    product's time)."""
+    two = np.uint64(2)
     if val.shape[1] == 2:
         for r in range(lo, hi):
-            g0 = 0.0
-            g1 = 0.0
-            for k in range(start[r], stop[r]):
-                xc = x[col[k]]
-                g0 += val[k, 0] * xc
-                g1 += val[k, 1] * xc
+            a0 = 0.0
+            a1 = 0.0
+            b0 = 0.0
+            b1 = 0.0
+            k = start[r]
+            e = stop[r]
+            while k + ONE < e:
+                xa = x[col[k]]
+                xb = x[col[k + ONE]]
+                a0 += val[k, 0] * xa
+                a1 += val[k, 1] * xa
+                b0 += val[k + ONE, 0] * xb
+                b1 += val[k + ONE, 1] * xb
+                k += two
+            if k < e:
+                xa = x[col[k]]
+                a0 += val[k, 0] * xa
+                a1 += val[k, 1] * xa
+            g0 = a0 + b0
+            g1 = a1 + b1
             for k in range(start[r], stop[r]):
                 bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1
-    else:
+    else:  # 3D: one chain (two were 1.04x at 3D 100 k, whose product waits on memory instead)
         for r in range(lo, hi):
             g0 = 0.0
             g1 = 0.0
