@@ -50,6 +50,39 @@ def test_laplacian_of_quadratic_field_is_exact(dim):
     assert np.abs(lap[inner, 0] - exact).max() / abs(exact) < 1e-10
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_divergence_of_linear_field_is_exact_and_the_fused_pass_is_both_passes(dim):
+    """Eq 19's inner-product divergence of u = A x is tr A on the lattice's interior (the lattice's
+    second moment is isotropic), and the step's one pass (number density, count and divergence,
+    ``number_density_count_and_divergence``) gives what the two kernels give, also with the
+    divergence at another radius than the number density's and on disordered particles."""
+    l0 = 0.01
+    m = 13 if dim == 2 else 9
+    pos = lattice(dim, m, l0)
+    re = 2.1 * l0
+    nl = NeighborList(pos.min(0) - l0, pos.max(0) + l0, 2.6 * l0, 0.2 * l0)
+    nl.build(pos)
+    n0, _ = op.lattice_constants(dim, re, l0)
+    A = np.array([[0.8, -0.3, 0.2], [0.5, -1.9, 0.4], [0.1, 0.7, 0.6]])[:dim, :dim]
+    u = pos @ A.T + 1.0
+    inner = np.all(np.abs(pos - pos.mean(0)) < (m / 2 - 3) * l0, axis=1)
+    every = np.ones(len(pos), bool)
+    zero = np.zeros(dim)
+    div = op.divergence(pos, u, *nl.short, re, dim / n0, every, inner, zero)
+    assert inner.sum() > 5
+    assert np.abs(div[inner] - np.trace(A)).max() < 1e-10 * np.abs(A).max()
+    assert not div[~inner].any()  # zero off dst
+    rng = np.random.default_rng(3)
+    for p in (pos, pos + rng.uniform(-0.2, 0.2, pos.shape) * l0):
+        nl.build(p)
+        src = rng.random(len(p)) < 0.8
+        for re_div in (re, 2.4 * l0):
+            n, cnt, d = op.number_density_count_and_divergence(p, *nl.short, re, u, re_div, dim / n0, src, inner, zero)
+            n1, c1 = op.number_density_and_count(p, *nl.short, re, zero)
+            assert np.array_equal(n, n1) and np.array_equal(cnt, c1)
+            assert np.array_equal(d, op.divergence(p, u, *nl.short, re_div, dim / n0, src, inner, zero))
+
+
 def test_number_density_of_full_lattice_is_n0():
     l0 = 0.01
     pos = lattice(2, 15, l0)
