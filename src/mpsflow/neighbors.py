@@ -35,6 +35,18 @@ def distance2(pos, i, j, period):
     return dx * dx + dy * dy + dz * dz
 
 
+@nb.njit(cache=True, inline="always")
+def offset_and_distance2(pos, i, j, period):
+    """(dx, dy, dz, |r_ij|^2) with r_ij = r_j - r_i (minimum image; dz = 0 in 2D), the same
+    operations as ``distance2``."""
+    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
+    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
+    if pos.shape[1] == 2:
+        return dx, dy, 0.0, dx * dx + dy * dy
+    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
+    return dx, dy, dz, dx * dx + dy * dy + dz * dz
+
+
 @nb.njit(cache=True, parallel=PARALLEL)
 def _cell_index(pos, lo, inv_cell, ncell, periodic):
     n, dim = pos.shape

@@ -12,7 +12,7 @@ import numba as nb
 import numpy as np
 
 from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned
-from ..neighbors import distance2, min_image
+from ..neighbors import distance2, min_image, offset_and_distance2
 
 
 @nb.njit(cache=True, inline="always")
@@ -61,6 +61,32 @@ def inverse_small(m, det_min, inv):
     inv[1, 2] = (m[0, 2] * m[1, 0] - m[0, 0] * m[1, 2]) / det
     inv[2, 2] = (m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]) / det
     return True
+
+
+@nb.njit(cache=True, inline="always")
+def inverse_moment_2d(m00, m01, m11):
+    """The inverse (l00, l01, l11) of the symmetric moment matrix [[m00, m01], [m01, m11]] of the
+    renormalisation, by its adjugate, and True where det > 1e-3 (``inverse_small``'s test); the
+    identity and False where the matrix is near singular (the row falls back to eq 19)."""
+    det = m00 * m11 - m01 * m01
+    if det > 1e-3:
+        return m11 / det, -m01 / det, m00 / det, True
+    return 1.0, 0.0, 1.0, False
+
+
+@nb.njit(cache=True, inline="always")
+def inverse_moment_3d(m00, m01, m02, m11, m12, m22):
+    """The inverse (l00, l01, l02, l11, l12, l22) of the symmetric 3x3 moment matrix (upper triangle
+    m00 .. m22) by its adjugate, and True where det > 1e-3; the identity and False where it is near
+    singular (as ``inverse_moment_2d``)."""
+    c00 = m11 * m22 - m12 * m12
+    c01 = m12 * m02 - m01 * m22
+    c02 = m01 * m12 - m11 * m02
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    if det > 1e-3:
+        return (c00 / det, c01 / det, c02 / det, (m00 * m22 - m02 * m02) / det, (m01 * m02 - m00 * m12) / det,
+                (m00 * m11 - m01 * m01) / det, True)
+    return 1.0, 0.0, 0.0, 1.0, 0.0, 1.0, False
 
 
 @nb.njit(cache=True, inline="always")
@@ -172,7 +198,7 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
     divergence of V* at U* with n* (2D 5 k 0.68x, 3D 100 k 0.66x the time of the two passes; the
     same bits). ``number_density_and_count`` and ``divergence`` are the two passes: each part
     alone runs faster in its own kernel (the number density 0.70x, the divergence 0.79x at 2D 5 k)."""
-    n, dim = pos.shape
+    n = pos.shape[0]
     out = np.zeros(n)
     cnt = np.zeros(n, np.int64)
     div = np.zeros(n)
@@ -186,14 +212,7 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
             di = dst[i]
             for q in range(ptr[i], end[i]):
                 j = idx[q]
-                dx = min_image(pos[j, 0] - pos[i, 0], period[0])  # written out for 2D and 3D
-                dy = min_image(pos[j, 1] - pos[i, 1], period[1])
-                dz = 0.0
-                if dim == 2:
-                    r2 = dx * dx + dy * dy
-                else:
-                    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
-                    r2 = dx * dx + dy * dy + dz * dz
+                dx, dy, dz, r2 = offset_and_distance2(pos, i, j, period)
                 w = weight_r2(r2, re)
                 s += w
                 if 0.0 < r2 < re * re:
@@ -527,7 +546,7 @@ def divergence_term(u, i, j, dx, dy, dz, w, r2):
 def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
     """Divergence model (the inner product form of eq 19):
     <div u>_i = (d/n0) sum_j (u_j - u_i) . r_ij / |r_ij|^2 w(r_ij); ``coef`` = d/n0."""
-    n, dim = pos.shape
+    n = pos.shape[0]
     out = np.zeros(n)
     nc = chunk_count(n)
     for c in nb.prange(nc):
@@ -540,14 +559,7 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
                 j = idx[q]
                 if not src[j]:
                     continue
-                dx = min_image(pos[j, 0] - pos[i, 0], period[0])  # written out for 2D and 3D
-                dy = min_image(pos[j, 1] - pos[i, 1], period[1])
-                dz = 0.0
-                if dim == 2:
-                    r2 = dx * dx + dy * dy
-                else:
-                    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
-                    r2 = dx * dx + dy * dy + dz * dz
+                dx, dy, dz, r2 = offset_and_distance2(pos, i, j, period)
                 w = weight_r2(r2, re)
                 if w > 0.0:
                     s += divergence_term(u, i, j, dx, dy, dz, w, r2)
@@ -678,7 +690,6 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         n += ONE
     l00 = 1.0
     l01 = 0.0
-    l10 = 0.0
     l11 = 1.0
     if renorm:
         m00 = 0.0
@@ -691,13 +702,7 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
             m00 += f * dx * dx
             m01 += f * dx * dy
             m11 += f * dy * dy
-        m10 = m01
-        det = m00 * m11 - m01 * m10
-        if det > 1e-3:  # as inverse_small: the identity where the moment matrix is near singular
-            l00 = m11 / det
-            l01 = -m01 / det
-            l10 = -m10 / det
-            l11 = m00 / det
+        l00, l01, l11, _ = inverse_moment_2d(m00, m01, m11)
     g0 = 0.0
     g1 = 0.0
     for t in range(n):
@@ -705,7 +710,7 @@ def _gradient_block_row_2d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         dy = geo[t, 1]
         f = geo[t, 2]
         e0 = l00 * dx + l01 * dy
-        e1 = l10 * dx + l11 * dy
+        e1 = l01 * dx + l11 * dy
         g0 -= f * e0
         g1 -= f * e1
         uj = unknown[nbr[t]]
@@ -767,11 +772,8 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
     l00 = 1.0
     l01 = 0.0
     l02 = 0.0
-    l10 = 0.0
     l11 = 1.0
     l12 = 0.0
-    l20 = 0.0
-    l21 = 0.0
     l22 = 1.0
     if renorm:
         m00 = 0.0
@@ -791,23 +793,7 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
             m11 += f * dy * dy
             m12 += f * dy * dz
             m22 += f * dz * dz
-        m10 = m01
-        m20 = m02
-        m21 = m12
-        c00 = m11 * m22 - m12 * m21
-        c01 = m12 * m20 - m10 * m22
-        c02 = m10 * m21 - m11 * m20
-        det = m00 * c00 + m01 * c01 + m02 * c02
-        if det > 1e-3:  # as inverse_small: the identity where the moment matrix is near singular
-            l00 = c00 / det
-            l10 = c01 / det
-            l20 = c02 / det
-            l01 = (m02 * m21 - m01 * m22) / det
-            l11 = (m00 * m22 - m02 * m20) / det
-            l21 = (m01 * m20 - m00 * m21) / det
-            l02 = (m01 * m12 - m02 * m11) / det
-            l12 = (m02 * m10 - m00 * m12) / det
-            l22 = (m00 * m11 - m01 * m10) / det
+        l00, l01, l02, l11, l12, l22, _ = inverse_moment_3d(m00, m01, m02, m11, m12, m22)
     g0 = 0.0
     g1 = 0.0
     g2 = 0.0
@@ -817,8 +803,8 @@ def _gradient_block_row_3d(pos, ptr, end, idx, re, coef, i, k, unknown, src, ren
         dz = geo[t, 2]
         f = geo[t, 3]
         e0 = l00 * dx + l01 * dy + l02 * dz
-        e1 = l10 * dx + l11 * dy + l12 * dz
-        e2 = l20 * dx + l21 * dy + l22 * dz
+        e1 = l01 * dx + l11 * dy + l12 * dz
+        e2 = l02 * dx + l12 * dy + l22 * dz
         g0 -= f * e0
         g1 -= f * e1
         g2 -= f * e2
@@ -1198,11 +1184,10 @@ def _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period
         m00 += t * dx * dx  # the moment matrix's upper triangle (it is symmetric)
         m01 += t * dx * dy
         m11 += t * dy * dy
-    m10 = m01
-    det = m00 * m11 - m01 * m10
-    if det > 1e-3:  # inverse_small's test
-        out[i, 0] = coef * ((m11 / det) * g0 + (-m01 / det) * g1)
-        out[i, 1] = coef * ((-m10 / det) * g0 + (m00 / det) * g1)
+    l00, l01, l11, inverted = inverse_moment_2d(m00, m01, m11)
+    if inverted:
+        out[i, 0] = coef * (l00 * g0 + l01 * g1)
+        out[i, 1] = coef * (l01 * g0 + l11 * g1)
     else:
         out[i, 0] = coef * g0
         out[i, 1] = coef * g1
@@ -1290,26 +1275,11 @@ def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period
         m11 += t * dy * dy
         m12 += t * dy * dz
         m22 += t * dz * dz
-    m10 = m01
-    m20 = m02
-    m21 = m12
-    c00 = m11 * m22 - m12 * m21
-    c01 = m12 * m20 - m10 * m22
-    c02 = m10 * m21 - m11 * m20
-    det = m00 * c00 + m01 * c01 + m02 * c02
-    if det > 1e-3:  # inverse_small's test
-        l00 = c00 / det
-        l10 = c01 / det
-        l20 = c02 / det
-        l01 = (m02 * m21 - m01 * m22) / det
-        l11 = (m00 * m22 - m02 * m20) / det
-        l21 = (m01 * m20 - m00 * m21) / det
-        l02 = (m01 * m12 - m02 * m11) / det
-        l12 = (m02 * m10 - m00 * m12) / det
-        l22 = (m00 * m11 - m01 * m10) / det
+    l00, l01, l02, l11, l12, l22, inverted = inverse_moment_3d(m00, m01, m02, m11, m12, m22)
+    if inverted:
         out[i, 0] = coef * (l00 * g0 + l01 * g1 + l02 * g2)
-        out[i, 1] = coef * (l10 * g0 + l11 * g1 + l12 * g2)
-        out[i, 2] = coef * (l20 * g0 + l21 * g1 + l22 * g2)
+        out[i, 1] = coef * (l01 * g0 + l11 * g1 + l12 * g2)
+        out[i, 2] = coef * (l02 * g0 + l12 * g1 + l22 * g2)
     else:
         out[i, 0] = coef * g0
         out[i, 1] = coef * g1
