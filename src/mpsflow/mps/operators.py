@@ -195,8 +195,8 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
 
     zero off ``dst``. Where re_div = re (the default re_number_density = re_gradient) each weight
     serves both sums: the step's source (eq 41's right side, ``MPSSimulation.source``) takes its
-    divergence of V* at U* with n* (2D 5 k 0.68x, 3D 100 k 0.66x the time of the two passes; the
-    same bits). ``number_density_and_count`` and ``divergence`` are the two passes: each part
+    divergence of V* at U* with n* (2D 5 k 0.73x, 3D 100 k 0.76-0.79x the time of the two passes;
+    the same bits). ``number_density_and_count`` and ``divergence`` are the two passes: each part
     alone runs faster in its own kernel (the number density 0.70x, the divergence 0.79x at 2D 5 k)."""
     n = pos.shape[0]
     out = np.zeros(n)
