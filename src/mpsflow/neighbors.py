@@ -23,28 +23,23 @@ def min_image(d, period):
 
 
 @nb.njit(cache=True, inline="always")
-def distance2(pos, i, j, period):
-    """|r_j - r_i|^2 (minimum image) in 2D or 3D, summed over the axes in order; written out (a
-    loop over the axes kept the kernels that use it 10-30% slower, and a loop kept as the other
-    dimensions' fallback cost about 1 s of compile in each kernel that inlines it)."""
-    dx = min_image(pos[j, 0] - pos[i, 0], period[0])
-    dy = min_image(pos[j, 1] - pos[i, 1], period[1])
-    if pos.shape[1] == 2:
-        return dx * dx + dy * dy
-    dz = min_image(pos[j, 2] - pos[i, 2], period[2])
-    return dx * dx + dy * dy + dz * dz
-
-
-@nb.njit(cache=True, inline="always")
 def offset_and_distance2(pos, i, j, period):
-    """(dx, dy, dz, |r_ij|^2) with r_ij = r_j - r_i (minimum image; dz = 0 in 2D), the same
-    operations as ``distance2``."""
+    """(dx, dy, dz, |r_ij|^2) with r_ij = r_j - r_i (minimum image; dz = 0 in 2D), summed over the
+    axes in order; written out (a loop over the axes kept the kernels that use it 10-30% slower,
+    and a loop kept as the other dimensions' fallback cost about 1 s of compile in each kernel
+    that inlines it)."""
     dx = min_image(pos[j, 0] - pos[i, 0], period[0])
     dy = min_image(pos[j, 1] - pos[i, 1], period[1])
     if pos.shape[1] == 2:
         return dx, dy, 0.0, dx * dx + dy * dy
     dz = min_image(pos[j, 2] - pos[i, 2], period[2])
     return dx, dy, dz, dx * dx + dy * dy + dz * dz
+
+
+@nb.njit(cache=True, inline="always")
+def distance2(pos, i, j, period):
+    """|r_j - r_i|^2 (minimum image) in 2D or 3D: ``offset_and_distance2``'s last value."""
+    return offset_and_distance2(pos, i, j, period)[3]
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
