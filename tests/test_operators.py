@@ -111,6 +111,63 @@ def test_neighbor_list_matches_brute_force_and_periodic_images():
         assert got == want
 
 
+def _listed_holds_every_neighbour(nl, pos, cutoff, short_cutoff, period):
+    """Every pair closer than the cutoff (short cutoff) is in the row (its short part): brute force."""
+    d = pos[None, :, :] - pos[:, None, :]
+    for a in range(pos.shape[1]):
+        if period[a] > 0:
+            d[..., a] -= period[a] * np.round(d[..., a] / period[a])
+    r = np.sqrt((d ** 2).sum(-1))
+    np.fill_diagonal(r, np.inf)
+    ptr, end, idx = nl.full
+    _, send, _ = nl.short
+    for i in range(len(pos)):
+        if not set(np.flatnonzero(r[i] < cutoff).tolist()) <= set(idx[ptr[i]:end[i]].tolist()):
+            return False
+        if not set(np.flatnonzero(r[i] < short_cutoff).tolist()) <= set(idx[ptr[i]:send[i]].tolist()):
+            return False
+    return True
+
+
+def test_verlet_list_kept_while_every_separation_changed_less_than_the_skin():
+    """The rebuild rule (``displacement_spread2``): a drift common to all particles, or to the moving
+    ones beside fixed walls, keeps the list as long as no pair's separation can have changed by
+    the skin, and the list always holds every neighbour (brute force after every update); particles
+    moving head-on at random signs are rebuilt for at skin/2 as before."""
+    rng = np.random.default_rng(11)
+    cutoff, skin, short = 0.1, 0.02, 0.06
+    period = np.array([1.0, 0.0])
+    pos0 = 0.1 + 0.8 * rng.random((400, 2))
+    # 1. a common drift along x: far beyond skin/2 (0.01) and no rebuild
+    nl = NeighborList([0, 0], [1, 1], cutoff, skin, period=period, short_cutoff=short)
+    nl.build(pos0)
+    for k in range(1, 6):
+        pos = pos0 + np.array([0.009 * k, 0.0])
+        assert not nl.update(pos)
+        assert _listed_holds_every_neighbour(nl, pos, cutoff, short, period)
+    # 2. half the particles fixed (walls), the others drifting: kept while the drift is under the skin
+    nl.build(pos0)
+    moving = rng.random(400) < 0.5
+    for drift, rebuilt in ((0.006, False), (0.012, False), (0.0195, False), (0.0205, True)):
+        pos = pos0.copy()
+        pos[moving] += np.array([drift * 0.6, drift * 0.8])
+        assert nl.update(pos) == rebuilt
+        assert _listed_holds_every_neighbour(nl, pos, cutoff, short, period)
+    # 3. head-on (random signs along x): the spread is each one's displacement, rebuilt past skin/2
+    nl.build(pos0)
+    sign = np.where(rng.random(400) < 0.5, -1.0, 1.0)
+    for v, rebuilt in ((0.004, False), (0.0095, False), (0.0105, True)):
+        pos = pos0.copy()
+        pos[:, 0] += sign * v
+        assert nl.update(pos) == rebuilt
+        assert _listed_holds_every_neighbour(nl, pos, cutoff, short, period)
+    # a list kept past skin/2 of head-on motion would miss pairs: the check above can fail
+    nl.build(pos0)
+    pos = pos0.copy()
+    pos[:, 0] += sign * 0.0195
+    assert not _listed_holds_every_neighbour(nl, pos, cutoff, short, period)
+
+
 def test_inactive_particles_get_no_row_but_stay_neighbours():
     """MPS's dummy particles: no list of their own (the search skips them), yet every active row
     within reach still lists them, as a brute-force search does."""

@@ -2,7 +2,8 @@
 
 The list holds, for each particle, every other particle closer than
 ``cutoff + skin`` (a Verlet skin): it stays a superset of the true
-neighbourhood until some particle has moved ``skin / 2``, so one build serves
+neighbourhood until some pair's separation has changed by ``skin`` (bounded from the
+particles' displacements, ``displacement_spread2``), so one build serves
 several stages and steps. Kernels always test the real distance, so results are
 the same as with an exact list. Periodic axes use the minimum image.
 """
@@ -274,11 +275,49 @@ class NeighborList:
         return unsigned(self.ptr), unsigned(self.send), unsigned(self.idx)
 
     def update(self, pos: np.ndarray) -> bool:
-        """Rebuild if some particle moved more than skin/2 since the last build; True if rebuilt."""
-        if self._ref is None or self._ref.shape != pos.shape or _max_disp2(pos, self._ref, self.period) > (0.5 * self.skin) ** 2:
+        """Rebuild unless every pair's separation has changed by less than the skin since the last
+        build (``displacement_spread2``); True if rebuilt."""
+        if self._ref is None or self._ref.shape != pos.shape or \
+                displacement_spread2(pos, self._ref, self.period) > (0.5 * self.skin) ** 2:
             self.build(pos)
             return True
         return False
+
+
+@nb.njit(cache=True)
+def displacement_spread2(pos, ref, period):
+    """R^2, R a radius such that every particle's displacement d_i since the last build lies
+    within R of one common vector c: R = min(max_i |d_i|, max_i |d_i - c|), c the midpoint of the
+    displacements' bounding box. Then every pair's separation has changed by
+    |d_j - d_i| <= 2 R, so while R <= skin/2 a pair not listed (farther than cutoff + skin apart
+    at the build) is still farther than the cutoff and the list holds every neighbour. With c = 0
+    this is the usual rule (no particle moved skin/2); a common drift costs nothing (2D dam
+    break at Courant 0.2: each step moves the fastest particle 0.2 l0 = skin/2, but the
+    displacements lie within 0.09-0.13 l0 of their box's midpoint: a build every second step
+    instead of 0.9 a step in the first 0.27 s, docs/performance.md, 24th session). Serial: two
+    light O(N) passes (about 10 us each at 7 k particles; a parallel form cost 2 s of compile)."""
+    n, dim = pos.shape
+    lo = np.zeros(3)
+    hi = np.zeros(3)
+    m0 = 0.0
+    for i in range(n):
+        s = 0.0
+        for a in range(dim):
+            d = min_image(pos[i, a] - ref[i, a], period[a])
+            if i == 0 or d < lo[a]:
+                lo[a] = d
+            if i == 0 or d > hi[a]:
+                hi[a] = d
+            s += d * d
+        m0 = max(m0, s)
+    m1 = 0.0
+    for i in range(n):
+        s = 0.0
+        for a in range(dim):
+            d = min_image(pos[i, a] - ref[i, a], period[a]) - 0.5 * (lo[a] + hi[a])
+            s += d * d
+        m1 = max(m1, s)
+    return min(m0, m1)
 
 
 @nb.njit(cache=True)
