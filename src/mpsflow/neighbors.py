@@ -287,37 +287,43 @@ class NeighborList:
 @nb.njit(cache=True)
 def displacement_spread2(pos, ref, period):
     """R^2, R a radius such that every particle's displacement d_i since the last build lies
-    within R of one common vector c: R = min(max_i |d_i|, max_i |d_i - c|), c the midpoint of the
-    displacements' bounding box. Then every pair's separation has changed by
+    within R of one common vector c: R = min(max_i |d_i|, half the diagonal of the displacements'
+    bounding box) (c = 0, or c the box's centre). Then every pair's separation has changed by
     |d_j - d_i| <= 2 R, so while R <= skin/2 a pair not listed (farther than cutoff + skin apart
     at the build) is still farther than the cutoff and the list holds every neighbour. With c = 0
     this is the usual rule (no particle moved skin/2); a common drift costs nothing (2D dam
     break at Courant 0.2: each step moves the fastest particle 0.2 l0 = skin/2, but the
-    displacements lie within 0.09-0.13 l0 of their box's midpoint: a build every second step
-    instead of 0.9 a step in the first 0.27 s, docs/performance.md, 24th session). Serial: two
-    light O(N) passes (about 10 us each at 7 k particles; a parallel form cost 2 s of compile)."""
+    displacements lie within about 0.1 l0 of one vector: a build every second step instead of 0.9
+    a step in the first 0.27 s, docs/performance.md, 24th session). One serial O(N) pass (a
+    parallel form cost 2 s of compile)."""
     n, dim = pos.shape
-    lo = np.zeros(3)
-    hi = np.zeros(3)
+    if n == 0:
+        return 0.0
+    anyper = period.max() > 0.0  # the minimum image only where an axis is periodic
+    lo0 = hi0 = lo1 = hi1 = lo2 = hi2 = 0.0  # the box holds d_0 (every d_i, after the loop)
     m0 = 0.0
     for i in range(n):
-        s = 0.0
-        for a in range(dim):
-            d = min_image(pos[i, a] - ref[i, a], period[a])
-            if i == 0 or d < lo[a]:
-                lo[a] = d
-            if i == 0 or d > hi[a]:
-                hi[a] = d
-            s += d * d
-        m0 = max(m0, s)
-    m1 = 0.0
-    for i in range(n):
-        s = 0.0
-        for a in range(dim):
-            d = min_image(pos[i, a] - ref[i, a], period[a]) - 0.5 * (lo[a] + hi[a])
-            s += d * d
-        m1 = max(m1, s)
-    return min(m0, m1)
+        d0 = pos[i, 0] - ref[i, 0]
+        d1 = pos[i, 1] - ref[i, 1]
+        d2 = pos[i, 2] - ref[i, 2] if dim == 3 else 0.0
+        if anyper:
+            d0 = min_image(d0, period[0])
+            d1 = min_image(d1, period[1])
+            if dim == 3:
+                d2 = min_image(d2, period[2])
+        if i == 0:
+            lo0 = hi0 = d0
+            lo1 = hi1 = d1
+            lo2 = hi2 = d2
+        lo0 = min(lo0, d0)
+        hi0 = max(hi0, d0)
+        lo1 = min(lo1, d1)
+        hi1 = max(hi1, d1)
+        lo2 = min(lo2, d2)
+        hi2 = max(hi2, d2)
+        m0 = max(m0, d0 * d0 + d1 * d1 + d2 * d2)
+    diag2 = (hi0 - lo0) ** 2 + (hi1 - lo1) ** 2 + (hi2 - lo2) ** 2
+    return min(m0, 0.25 * diag2)
 
 
 @nb.njit(cache=True)
