@@ -470,8 +470,9 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
 class FixedNeighborList:
     """Neighbour list in fixed-capacity rows: the neighbours of i are ``nbr[i, :cnt[i]]``.
 
-    The same cells, stencil, Verlet skin and rebuild rule (a particle moved more than
-    skin/2 since the last build) as :class:`NeighborList`, but one search pass instead of a
+    The same cells, stencil and Verlet skin as :class:`NeighborList`, with the plain rebuild rule
+    (a particle moved more than skin/2 since the last build: WCSPH takes each particle's
+    displacement in its own fused pass, ``due``), but one search pass instead of a
     count and a fill pass (the rows have a fixed capacity, grown when a row overflows), int32
     indices, candidates scanned from cell-sorted positions (one contiguous run of cells per
     stencil row) and rows filtered by kind: a particle with ``full[i]`` gets every neighbour,
