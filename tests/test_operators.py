@@ -129,33 +129,37 @@ def _listed_holds_every_neighbour(nl, pos, cutoff, short_cutoff, period):
     return True
 
 
-def test_verlet_list_kept_while_every_separation_changed_less_than_the_skin():
+@pytest.mark.parametrize("dim", [2, 3])
+def test_verlet_list_kept_while_every_separation_changed_less_than_the_skin(dim):
     """The rebuild rule (``displacement_spread2``): a drift common to all particles, or to the moving
     ones beside fixed walls, keeps the list as long as no pair's separation can have changed by
     the skin, and the list always holds every neighbour (brute force after every update); particles
     moving head-on at random signs are rebuilt for at skin/2 as before."""
     rng = np.random.default_rng(11)
     cutoff, skin, short = 0.1, 0.02, 0.06
-    period = np.array([1.0, 0.0])
-    pos0 = 0.1 + 0.8 * rng.random((400, 2))
+    n = 400 if dim == 2 else 1500
+    period = np.array([1.0] + [0.0] * (dim - 1))
+    x = np.eye(dim)[0]
+    slant = np.array([0.6, 0.8]) if dim == 2 else np.array([0.48, 0.64, 0.6])  # a unit vector
+    pos0 = 0.1 + 0.8 * rng.random((n, dim))
     # 1. a common drift along x: far beyond skin/2 (0.01) and no rebuild
-    nl = NeighborList([0, 0], [1, 1], cutoff, skin, period=period, short_cutoff=short)
+    nl = NeighborList([0] * dim, [1] * dim, cutoff, skin, period=period, short_cutoff=short)
     nl.build(pos0)
     for k in range(1, 6):
-        pos = pos0 + np.array([0.009 * k, 0.0])
+        pos = pos0 + 0.009 * k * x
         assert not nl.update(pos)
         assert _listed_holds_every_neighbour(nl, pos, cutoff, short, period)
     # 2. half the particles fixed (walls), the others drifting: kept while the drift is under the skin
     nl.build(pos0)
-    moving = rng.random(400) < 0.5
+    moving = rng.random(n) < 0.5
     for drift, rebuilt in ((0.006, False), (0.012, False), (0.0195, False), (0.0205, True)):
         pos = pos0.copy()
-        pos[moving] += np.array([drift * 0.6, drift * 0.8])
+        pos[moving] += drift * slant
         assert nl.update(pos) == rebuilt
         assert _listed_holds_every_neighbour(nl, pos, cutoff, short, period)
     # 3. head-on (random signs along x): the spread is each one's displacement, rebuilt past skin/2
     nl.build(pos0)
-    sign = np.where(rng.random(400) < 0.5, -1.0, 1.0)
+    sign = np.where(rng.random(n) < 0.5, -1.0, 1.0)
     for v, rebuilt in ((0.004, False), (0.0095, False), (0.0105, True)):
         pos = pos0.copy()
         pos[:, 0] += sign * v
