@@ -205,7 +205,7 @@ def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
     inf = np.full(2, np.inf)
     count, d2 = eq.start_step(S, fidx, cj, cw, cc, gw, dd, x, vel.copy(), acc, r, drho, inv, pp, 0.0, 0.0, rho0, b,
                               7.0, fl, -inf, inf, np.ones(2, np.bool_), np.zeros((0, 2)), np.zeros((0, 2)), 0.5,
-                              pos.copy(), per, np.zeros(nf), one_run)
+                              pos.copy(), per, np.zeros((nf, 2)), one_run)
     np.testing.assert_allclose(drho[fl], d_ref, rtol=1e-9, atol=1e-9 * np.abs(d_ref).max())
     assert count == 0 and d2 == 0.0 and np.array_equal(x, pos) and np.array_equal(r, rho)
 
@@ -241,7 +241,7 @@ def test_passes_do_not_depend_on_the_split_into_runs_nor_on_the_wall_row_shortcu
         g = sim.walls
         count, d2 = eq.start_step(S2, sim.fidx, cj, cw, cc, gw, dd, pos, vel, acc, r, drho, inv, pp, 1e-4, 2e-4,
                                   sim.rho0, sim.B, sim.gamma, sim.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
-                                  g.restitution, nl._ref, sim.period, np.zeros(len(sim.fidx)), bounds)
+                                  g.restitution, nl._ref, sim.period, np.zeros((len(sim.fidx), sim.dim)), bounds)
         rows = [np.concatenate([cw[k, :cc[k]].ravel() for k in range(len(cc))])]
         outs.append([acc, vel, cc, gw, dd, a2, v2, S2, pos, r, drho, pp, np.array([count, d2])] + rows)
     for o in outs[1:]:

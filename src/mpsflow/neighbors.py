@@ -326,21 +326,6 @@ def displacement_spread2(pos, ref, period):
     return min(m0, 0.25 * diag2)
 
 
-@nb.njit(cache=True)
-def _max_disp2(pos, ref, period):
-    """The largest squared displacement since the last build. Serial: a light O(N) pass (10 us
-    at 7 k particles) whose parallel form cost 2 s of compile."""
-    n, dim = pos.shape
-    m = 0.0
-    for i in range(n):
-        s = 0.0
-        for a in range(dim):
-            d = min_image(pos[i, a] - ref[i, a], period[a])
-            s += d * d
-        m = max(m, s)
-    return m
-
-
 # ----------------------------------------------------------------------------- fixed-row lists
 @nb.njit(cache=True)
 def _scan_run(ps, order, i, row, x0, x1, x2, q0, q1, dim, anyper, period, r2max, r2short, nbr, cap, w):
@@ -470,9 +455,8 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
 class FixedNeighborList:
     """Neighbour list in fixed-capacity rows: the neighbours of i are ``nbr[i, :cnt[i]]``.
 
-    The same cells, stencil and Verlet skin as :class:`NeighborList`, with the plain rebuild rule
-    (a particle moved more than skin/2 since the last build: WCSPH takes each particle's
-    displacement in its own fused pass, ``due``), but one search pass instead of a
+    The same cells, stencil, Verlet skin and rebuild rule (``displacement_spread2``; WCSPH takes the
+    displacements in its own fused pass and asks ``due``) as :class:`NeighborList`, but one search pass instead of a
     count and a fill pass (the rows have a fixed capacity, grown when a row overflows), int32
     indices, candidates scanned from cell-sorted positions (one contiguous run of cells per
     stencil row) and rows filtered by kind: a particle with ``full[i]`` gets every neighbour,
@@ -522,14 +506,16 @@ class FixedNeighborList:
 
     cell_order = NeighborList.cell_order  # the same cells
 
-    def due(self, max_disp2: float) -> bool:
-        """A rebuild is due: some particle moved more than skin/2 (``max_disp2``: the largest
-        squared displacement since the last build)."""
-        return self._ref is None or max_disp2 > (0.5 * self.skin) ** 2
+    def due(self, spread2: float) -> bool:
+        """A rebuild is due: ``spread2``, R^2 of ``displacement_spread2`` since the last build, is
+        above (skin/2)^2 (some pair's separation may have changed by the skin)."""
+        return self._ref is None or spread2 > (0.5 * self.skin) ** 2
 
     def update(self, pos: np.ndarray) -> bool:
-        """Rebuild if some particle moved more than skin/2 since the last build; True if rebuilt."""
-        if self._ref is None or self._ref.shape != pos.shape or self.due(_max_disp2(pos, self._ref, self.period)):
+        """Rebuild unless every pair's separation has changed by less than the skin since the last
+        build (``displacement_spread2``); True if rebuilt."""
+        if self._ref is None or self._ref.shape != pos.shape or \
+                self.due(displacement_spread2(pos, self._ref, self.period)):
             self.build(pos)
             return True
         return False

@@ -203,7 +203,7 @@ class WCSPHSimulation(ParticleSimulation):
             w.dd = np.zeros(nf)
             w.a2 = np.zeros(nf)
             w.v2 = np.zeros(nf)
-            w.disp2 = np.zeros(nf)
+            w.disp = np.zeros((nf, self.dim))
             w.at = None
         return w
 
@@ -316,13 +316,13 @@ class WCSPHSimulation(ParticleSimulation):
         nl, g = self.nlist, self.walls
         t0 = _time.perf_counter()
         # kick, continuity, drift, wall guard, Tait, packed fluid rows (equations.start_step)
-        count, disp2 = eq.start_step(self.S, self.fidx, w.cj, w.cw, w.cc, w.gw, w.dd, self.pos, self.vel, self.acc,
+        count, spread2 = eq.start_step(self.S, self.fidx, w.cj, w.cw, w.cc, w.gw, w.dd, self.pos, self.vel, self.acc,
                                      self.rho, self.drho, self.inv_rho, self.pressure, 0.5 * dt, dt, self.rho0, self.B,
                                      self.gamma, self.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
-                                     g.restitution, nl._ref, self.period, w.disp2, self._bounds(w))
+                                     g.restitution, nl._ref, self.period, w.disp, self._bounds(w))
         g.count += int(count)  # a guard only: Adami walls should never need it
         t1 = _time.perf_counter()
-        if nl.due(disp2):
+        if nl.due(spread2):
             nl.build(self.pos)
             w = self._work_arrays()
         t2 = _time.perf_counter()
