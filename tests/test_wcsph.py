@@ -203,11 +203,10 @@ def test_fused_passes_match_a_dense_evaluation_of_the_same_equations():
     drho = np.zeros(n)
     x, r, inv, pp = pos.copy(), rho.copy(), 1 / rho, p.copy()
     inf = np.full(2, np.inf)
-    count, d2 = eq.start_step(S, fidx, cj, cw, cc, gw, dd, x, vel.copy(), acc, r, drho, inv, pp, 0.0, 0.0, rho0, b,
-                              7.0, fl, -inf, inf, np.ones(2, np.bool_), np.zeros((0, 2)), np.zeros((0, 2)), 0.5,
-                              pos.copy(), per, np.zeros((nf, 2)), one_run)
+    count = eq.start_step(S, fidx, cj, cw, cc, gw, dd, x, vel.copy(), acc, r, drho, inv, pp, 0.0, 0.0, rho0, b,
+                          7.0, fl, -inf, inf, np.ones(2, np.bool_), np.zeros((0, 2)), np.zeros((0, 2)), 0.5, one_run)
     np.testing.assert_allclose(drho[fl], d_ref, rtol=1e-9, atol=1e-9 * np.abs(d_ref).max())
-    assert count == 0 and d2 == 0.0 and np.array_equal(x, pos) and np.array_equal(r, rho)
+    assert count == 0 and np.array_equal(x, pos) and np.array_equal(r, rho)
 
 
 def test_passes_do_not_depend_on_the_split_into_runs_nor_on_the_wall_row_shortcut():
@@ -239,11 +238,11 @@ def test_passes_do_not_depend_on_the_split_into_runs_nor_on_the_wall_row_shortcu
         S2, pos, r, pp = sim.S.copy(), sim.pos.copy(), sim.rho.copy(), sim.pressure.copy()
         drho, inv = np.zeros(sim.n), sim.inv_rho.copy()
         g = sim.walls
-        count, d2 = eq.start_step(S2, sim.fidx, cj, cw, cc, gw, dd, pos, vel, acc, r, drho, inv, pp, 1e-4, 2e-4,
-                                  sim.rho0, sim.B, sim.gamma, sim.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
-                                  g.restitution, nl._ref, sim.period, np.zeros((len(sim.fidx), sim.dim)), bounds)
+        count = eq.start_step(S2, sim.fidx, cj, cw, cc, gw, dd, pos, vel, acc, r, drho, inv, pp, 1e-4, 2e-4,
+                              sim.rho0, sim.B, sim.gamma, sim.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
+                              g.restitution, bounds)
         rows = [np.concatenate([cw[k, :cc[k]].ravel() for k in range(len(cc))])]
-        outs.append([acc, vel, cc, gw, dd, a2, v2, S2, pos, r, drho, pp, np.array([count, d2])] + rows)
+        outs.append([acc, vel, cc, gw, dd, a2, v2, S2, pos, r, drho, pp, np.array([count])] + rows)
     for o in outs[1:]:
         for a, b in zip(outs[0], o):
             assert np.array_equal(a, b)

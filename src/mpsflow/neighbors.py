@@ -455,8 +455,8 @@ def _fill_rows(pos, ps, cid, order, start, ncell, periodic, period, r2max, full,
 class FixedNeighborList:
     """Neighbour list in fixed-capacity rows: the neighbours of i are ``nbr[i, :cnt[i]]``.
 
-    The same cells, stencil, Verlet skin and rebuild rule (``displacement_spread2``; WCSPH takes the
-    displacements in its own fused pass and asks ``due``) as :class:`NeighborList`, but one search pass instead of a
+    The same cells, stencil, Verlet skin and rebuild rule (``displacement_spread2``) as
+    :class:`NeighborList`, but one search pass instead of a
     count and a fill pass (the rows have a fixed capacity, grown when a row overflows), int32
     indices, candidates scanned from cell-sorted positions (one contiguous run of cells per
     stencil row) and rows filtered by kind: a particle with ``full[i]`` gets every neighbour,
@@ -506,16 +506,11 @@ class FixedNeighborList:
 
     cell_order = NeighborList.cell_order  # the same cells
 
-    def due(self, spread2: float) -> bool:
-        """A rebuild is due: ``spread2``, R^2 of ``displacement_spread2`` since the last build, is
-        above (skin/2)^2 (some pair's separation may have changed by the skin)."""
-        return self._ref is None or spread2 > (0.5 * self.skin) ** 2
-
     def update(self, pos: np.ndarray) -> bool:
         """Rebuild unless every pair's separation has changed by less than the skin since the last
         build (``displacement_spread2``); True if rebuilt."""
         if self._ref is None or self._ref.shape != pos.shape or \
-                self.due(displacement_spread2(pos, self._ref, self.period)):
+                displacement_spread2(pos, self._ref, self.period) > (0.5 * self.skin) ** 2:
             self.build(pos)
             return True
         return False

@@ -383,7 +383,7 @@ def drift(pos, vel, rho, drho, kind, dt):
 #
 #   start_step     kick v += dt/2 a, continuity + diffusion from the pair factors the last
 #                  fluid_forces pass stored, drift x += dt v, rho += dt D rho/Dt, the wall guard,
-#                  Tait, the packed state, the largest displacement since the neighbour build
+#                  Tait, the packed state
 #   wall_state     Adami's wall pressure, density and ghost velocity (solid rows)
 #   fluid_forces   momentum + kick v += dt/2 a; and, at the same x and rho, the factors of the next
 #                  step's continuity: V_j F x_ij per fluid pair, sum_walls V_j F x_ij and the
@@ -427,37 +427,9 @@ def guard_due(pos, i, lo, hi, closed_hi, obs_lo, obs_hi):
     return False
 
 
-@nb.njit(cache=True)
-def spread2_with_zero(disp, zero):
-    """``neighbors.displacement_spread2``'s R^2 from the displacements ``disp`` (m x dim), the zero
-    vector counted in too with ``zero`` (particles that do not move: WCSPH's walls): min(max |d|^2,
-    a quarter of the squared diagonal of the displacements' box). Serial, one pass."""
-    m, dim = disp.shape
-    lo = np.zeros(3)
-    hi = np.zeros(3)
-    m0 = 0.0
-    if m == 0:
-        return m0
-    for a in range(dim):
-        lo[a] = 0.0 if zero else disp[0, a]
-        hi[a] = lo[a]
-    for k in range(m):
-        s = 0.0
-        for a in range(dim):
-            d = disp[k, a]
-            lo[a] = min(lo[a], d)
-            hi[a] = max(hi[a], d)
-            s += d * d
-        m0 = max(m0, s)
-    diag2 = 0.0
-    for a in range(dim):
-        diag2 += (hi[a] - lo[a]) ** 2
-    return min(m0, 0.25 * diag2)
-
-
 @nb.njit(cache=True, parallel=True, error_model="numpy")
 def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p, half_dt, dt, rho0, b, gamma,
-               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, ref, period, disp, bounds):
+               fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution, bounds):
     """First half of a kick-drift-kick step on the fluid (see the notes above), one pass:
 
     v^{n+1/2} = v^n + dt/2 a^n; D rho_i/Dt = rho_i sum_j V_j F x_ij . v_ij + D_i (continuity, Monaghan
@@ -470,16 +442,13 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
     that ``vel`` keeps v^n during the pass: v^{n+1/2} goes to the velocity columns of ``S`` only,
     and :func:`fluid_forces` writes v^{n+1} into ``vel``. ``bounds``: the fluid rows in runs, one
     per thread (:func:`balanced_chunks`; no default, so that every caller compiles the same
-    specialisation). ``disp`` (nf x dim): each fluid particle's displacement from ``ref``, the
-    last neighbour build's positions.
-    Returns (guard corrections, R^2 of :func:`displacement_spread2` over the fluid's displacements
-    and the walls' zero, the neighbour list's rebuild test).
+    specialisation).
+    Returns the number of guard corrections.
     """
     nf = fidx.shape[0]
     dim = pos.shape[1]
     dim3 = dim == 3
     V, R = dim, 2 * dim
-    anyper = period.max() > 0.0  # as in fluid_forces: not a literal False reassigned
     bb = bounds
     due = 0
     for t in nb.prange(bb.shape[0] - 1):
@@ -513,7 +482,6 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
                 x = pos[i, a] + dt * S[i, V + a]
                 pos[i, a] = x
                 S[i, a] = x
-                disp[k, a] = min_image(x - ref[i, a], period[a]) if anyper else x - ref[i, a]
             S[i, R] = rho_i
             S[i, R + 1] = ir
             S[i, R + 2] = pi
@@ -522,13 +490,12 @@ def start_step(S, fidx, cj, cw, cc, gw, dd, pos, vel, acc, rho, drho, inv_rho, p
     count = 0
     if due:
         count = reflect_at_box_walls(pos, S[:, V:V + dim], fluid, lo, hi, closed_hi, obs_lo, obs_hi, restitution)
-    if count:  # a particle was put back on a wall face: its packed position and displacement anew
+    if count:  # a particle was put back on a wall face: its packed position anew
         for k in range(nf):
             i = fidx[k]
             for a in range(dim):
                 S[i, a] = pos[i, a]
-                disp[k, a] = min_image(pos[i, a] - ref[i, a], period[a]) if anyper else pos[i, a] - ref[i, a]
-    return count, spread2_with_zero(disp, nf < pos.shape[0])
+    return count
 
 
 @nb.njit(cache=True, parallel=True)

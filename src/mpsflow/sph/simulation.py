@@ -141,7 +141,7 @@ class WCSPHSimulation(ParticleSimulation):
         self.dt_counts: dict[str, int] = {}
         self.timers = {"neighbors": 0.0, "continuity": 0.0, "walls": 0.0, "momentum": 0.0}
         # per-step work arrays: the continuity factors fluid_forces leaves for the next step (valid
-        # for the state at ``at``), the squared |a|, |v| and displacements of the fluid rows. A plain
+        # for the state at ``at``), the squared |a| and |v| of the fluid rows. A plain
         # namespace, so checkpoints leave them out (they are recomputed from the packed state S).
         self._work = SimpleNamespace(at=None, vmax_at=None, vmax=0.0)
         t = case.tank
@@ -203,7 +203,6 @@ class WCSPHSimulation(ParticleSimulation):
             w.dd = np.zeros(nf)
             w.a2 = np.zeros(nf)
             w.v2 = np.zeros(nf)
-            w.disp = np.zeros((nf, self.dim))
             w.at = None
         return w
 
@@ -316,14 +315,13 @@ class WCSPHSimulation(ParticleSimulation):
         nl, g = self.nlist, self.walls
         t0 = _time.perf_counter()
         # kick, continuity, drift, wall guard, Tait, packed fluid rows (equations.start_step)
-        count, spread2 = eq.start_step(self.S, self.fidx, w.cj, w.cw, w.cc, w.gw, w.dd, self.pos, self.vel, self.acc,
-                                     self.rho, self.drho, self.inv_rho, self.pressure, 0.5 * dt, dt, self.rho0, self.B,
-                                     self.gamma, self.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi,
-                                     g.restitution, nl._ref, self.period, w.disp, self._bounds(w))
+        count = eq.start_step(self.S, self.fidx, w.cj, w.cw, w.cc, w.gw, w.dd, self.pos, self.vel, self.acc,
+                              self.rho, self.drho, self.inv_rho, self.pressure, 0.5 * dt, dt, self.rho0, self.B,
+                              self.gamma, self.fluid, g.lo, g.hi, g.closed_hi, g.obs_lo, g.obs_hi, g.restitution,
+                              self._bounds(w))
         g.count += int(count)  # a guard only: Adami walls should never need it
         t1 = _time.perf_counter()
-        if nl.due(spread2):
-            nl.build(self.pos)
+        if nl.update(self.pos):  # the shared rebuild rule (neighbors.displacement_spread2)
             w = self._work_arrays()
         t2 = _time.perf_counter()
         self._wall_state()
