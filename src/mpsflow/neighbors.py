@@ -505,12 +505,4 @@ class FixedNeighborList:
         self.builds += 1
 
     cell_order = NeighborList.cell_order  # the same cells
-
-    def update(self, pos: np.ndarray) -> bool:
-        """Rebuild unless every pair's separation has changed by less than the skin since the last
-        build (``displacement_spread2``); True if rebuilt."""
-        if self._ref is None or self._ref.shape != pos.shape or \
-                displacement_spread2(pos, self._ref, self.period) > (0.5 * self.skin) ** 2:
-            self.build(pos)
-            return True
-        return False
+    update = NeighborList.update  # the same rebuild rule
