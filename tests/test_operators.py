@@ -54,8 +54,9 @@ def test_laplacian_of_quadratic_field_is_exact(dim):
 def test_divergence_of_linear_field_is_exact_and_the_fused_pass_is_both_passes(dim):
     """Eq 19's inner-product divergence of u = A x is tr A on the lattice's interior (the lattice's
     second moment is isotropic), and the step's one pass (number density, count and divergence,
-    ``number_density_count_and_divergence``) gives what the two kernels give, also with the
-    divergence at another radius than the number density's and on disordered particles."""
+    ``number_density_count_and_divergence``) gives what the two kernels give (to rounding: each
+    loop sums in its own vectorised order), also with the divergence at another radius than the
+    number density's and on disordered particles."""
     l0 = 0.01
     m = 13 if dim == 2 else 9
     pos = lattice(dim, m, l0)
@@ -79,8 +80,12 @@ def test_divergence_of_linear_field_is_exact_and_the_fused_pass_is_both_passes(d
         for re_div in (re, 2.4 * l0):
             n, cnt, d = op.number_density_count_and_divergence(p, *nl.short, re, u, re_div, dim / n0, src, inner, zero)
             n1, c1 = op.number_density_and_count(p, *nl.short, re, zero)
-            assert np.array_equal(n, n1) and np.array_equal(cnt, c1)
-            assert np.array_equal(d, op.divergence(p, u, *nl.short, re_div, dim / n0, src, inner, zero))
+            # the same sums, each loop's own order (jit.FASTMATH lets LLVM reorder them): equal to rounding
+            assert np.array_equal(cnt, c1)
+            assert np.abs(n - n1).max() <= 1e-14 * n1.max()
+            d1 = op.divergence(p, u, *nl.short, re_div, dim / n0, src, inner, zero)
+            assert np.abs(d - d1).max() <= 1e-13 * np.abs(d1).max()
+            assert np.array_equal(d != 0, d1 != 0)
 
 
 def test_number_density_of_full_lattice_is_n0():

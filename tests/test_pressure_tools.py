@@ -36,7 +36,8 @@ def test_number_density_gradient_is_the_derivative_of_the_number_density():
     nl.build(pos, active=np.ones(len(pos), bool))
     every = np.ones(len(pos), bool)
     nd, g = op.number_density_with_gradient(pos, *nl.full, re, every, every, np.zeros(2))
-    assert np.array_equal(nd, op.number_density(pos, *nl.full, re, np.zeros(2)))
+    n_ref = op.number_density(pos, *nl.full, re, np.zeros(2))
+    assert np.abs(nd - n_ref).max() <= 1e-14 * n_ref.max()  # the same terms, summed in another order
     i, h = 40, 1e-7
     for a in range(2):
         p1, p2 = pos.copy(), pos.copy()

@@ -17,10 +17,27 @@ int32 columns, 162 us with uint32 columns, 95 us with both unsigned (scipy's C++
 the same bits. For the same reason a loop over a block of rows or particles whose start is
 computed (``lo = (n * c) // CHUNKS``) runs as ``range(np.uint64(lo), np.uint64(hi))``: numba does
 not know such a start is non-negative, and tests every access through the loop variable.
+
+``FASTMATH`` is the ``fastmath=`` option of the kernels whose inner loop runs over a row of the
+neighbour list or of a sparse matrix. It lets LLVM reorder a loop's floating-point sums
+(``reassoc``, with ``nsz``: the sign of a zero sum is not kept) and fuse a multiply with an add
+(``contract``), which is what it needs to run such a loop four pairs at a time in the AVX2
+registers: a sum carried from one pair to the next is otherwise a chain that only one pair at a
+time can advance. The flags that would change results beyond rounding are left out: no ``nnan`` /
+``ninf`` (the NaN checks stay exact), no ``arcp`` / ``afn`` (divisions and square roots stay
+correctly rounded). The loops written for it have no branch inside: a pair beyond the radius, or
+a neighbour outside ``src``, adds a selected zero (``weight_r2``). Measured (twenty-fifth
+session, the viscous Laplacian at 2D 5 k on captured arguments, two threads): 695-735 us with
+the branches and without the flag, 230-264 us written for it. The sums are then taken in another
+order, fixed by the compiled code: the results change at rounding level (about 1e-16 of the
+largest value) and are still the same on every run and on any thread count, but may differ in
+the last bits on a CPU with other vector registers.
 """
 
 import numba as nb
 import numpy as np
+
+FASTMATH = {"reassoc", "nsz", "contract"}  # a set: numba takes a bool, a dict or a set
 
 PARALLEL = {"prange": True, "fusion": False, "comprehension": False, "setitem": False, "reduction": False,
             "numpy": False, "stencil": False, "inplace_binop": False}

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned
+from ..jit import CHUNKS, FASTMATH, ONE, PARALLEL, chunk_count, chunk_range, unsigned
 from ..neighbors import distance2, min_image, offset_and_distance2
 
 
@@ -25,11 +25,13 @@ def weight(r, re):
 
 @nb.njit(cache=True, inline="always")
 def weight_r2(r2, re):
-    """The weight w from the squared distance r2: the same value as :func:`weight`, without
-    the square root for the neighbours outside re."""
-    if r2 < re * re:
-        return weight(np.sqrt(r2), re)
-    return 0.0
+    """The weight w from the squared distance r2: the same value as :func:`weight`, taken without
+    a branch (the square root and the division for every pair, then 0 selected outside
+    0 < r < re), so that a pair loop compiled with ``jit.FASTMATH`` runs four pairs at a time.
+    (In a loop that does not vectorise, a branch that skips the square root for the pairs beyond
+    re is the faster: 1.48x on the viscous Laplacian, twenty-fourth session.)"""
+    w = re / np.sqrt(r2) - 1.0
+    return w if (r2 < re * re) & (r2 > 0.0) else 0.0
 
 
 @nb.njit(cache=True, inline="always")
@@ -158,32 +160,32 @@ def lattice_constants(dim: int, re: float, spacing: float = 1.0) -> tuple[float,
     return n0, lam
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def number_density_and_count(pos, ptr, end, idx, re, period):
     """(n_i, c_i) in one pass: the particle number density n_i = sum_{j != i} w(|r_ij|) (all
     particle kinds; Koshizuka & Oka 1996) and the number c_i of particles within re, itself
-    excluded (the "count" free-surface test needs both at the same positions)."""
+    excluded (the "count" free-surface test needs both at the same positions). The pair loop
+    has no branch (``jit.FASTMATH``)."""
     n = pos.shape[0]
     out = np.zeros(n)
     cnt = np.zeros(n, np.int64)
     nc = chunk_count(n)
+    re2 = re * re
     for b in nb.prange(nc):  # spread blocks: the particles without a row (dummies) are numbered last
         first, last = chunk_range(b, n, nc)
         for i in range(np.uint64(first), np.uint64(last)):
             s = 0.0
             c = 0
             for q in range(ptr[i], end[i]):
-                j = idx[q]
-                r2 = distance2(pos, i, j, period)
+                r2 = distance2(pos, i, idx[q], period)
                 s += weight_r2(r2, re)
-                if 0.0 < r2 < re * re:
-                    c += 1
+                c += (r2 < re2) & (r2 > 0.0)
             out[i] = s
             cnt[i] = c
     return out, cnt
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef, src, dst, period):
     """(n_i, c_i, <div u>_i) in one pass over the neighbour list: the particle number density
     n_i = sum_{j != i} w(|r_ij|) (all particle kinds; Koshizuka & Oka 1996), the number c_i of
@@ -203,6 +205,7 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
     cnt = np.zeros(n, np.int64)
     div = np.zeros(n)
     nc = chunk_count(n)
+    re2 = re * re
     for b in nb.prange(nc):  # spread blocks: the particles without a row (dummies) are numbered last
         first, last = chunk_range(b, n, nc)
         for i in range(np.uint64(first), np.uint64(last)):
@@ -210,17 +213,33 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
             c = 0
             sd = 0.0
             di = dst[i]
-            for q in range(ptr[i], end[i]):
-                j = idx[q]
-                dx, dy, dz, r2 = offset_and_distance2(pos, i, j, period)
-                w = weight_r2(r2, re)
-                s += w
-                if 0.0 < r2 < re * re:
-                    c += 1
-                if di and src[j]:
-                    wd = w if re_div == re else weight_r2(r2, re_div)
-                    if wd > 0.0:
-                        sd += divergence_term(u, i, j, dx, dy, dz, wd, r2)
+            # the pair loops have no branch (jit.FASTMATH): a neighbour outside src adds 0; the
+            # 2D loop is written out (a load under the 3D test inside the loop keeps it scalar)
+            if di and pos.shape[1] == 2:
+                xi = pos[i, 0]
+                yi = pos[i, 1]
+                for q in range(ptr[i], end[i]):
+                    j = idx[q]
+                    dx = min_image(pos[j, 0] - xi, period[0])
+                    dy = min_image(pos[j, 1] - yi, period[1])
+                    r2 = dx * dx + dy * dy
+                    s += weight_r2(r2, re)
+                    c += (r2 < re2) & (r2 > 0.0)
+                    wd = weight_r2(r2, re_div)
+                    sd += divergence_term_2d(u, i, j, dx, dy, wd if src[j] else 0.0, r2)
+            elif di:
+                for q in range(ptr[i], end[i]):
+                    j = idx[q]
+                    dx, dy, dz, r2 = offset_and_distance2(pos, i, j, period)
+                    s += weight_r2(r2, re)
+                    c += (r2 < re2) & (r2 > 0.0)
+                    wd = weight_r2(r2, re_div)
+                    sd += divergence_term(u, i, j, dx, dy, dz, wd if src[j] else 0.0, r2)
+            else:
+                for q in range(ptr[i], end[i]):
+                    r2 = distance2(pos, i, idx[q], period)
+                    s += weight_r2(r2, re)
+                    c += (r2 < re2) & (r2 > 0.0)
             out[i] = s
             cnt[i] = c
             if di:
@@ -249,9 +268,12 @@ def laplacian(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _laplacian_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
-    """``laplacian`` of a 2D vector field in 2D, its sums held in scalars."""
+    """``laplacian`` of a 2D vector field in 2D, its sums held in scalars; the pair loop has no
+    branch (a pair outside re or a neighbour outside ``src`` adds its value times a selected zero
+    weight: the fields are finite), so that it runs four pairs at a time (``jit.FASTMATH``; a
+    selected zero term instead of a zero weight keeps LLVM from vectorising the sum)."""
     n = pos.shape[0]
     out = np.zeros((n, 2))
     nc = chunk_count(n)
@@ -264,23 +286,22 @@ def _laplacian_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
             s1 = 0.0
             xi = pos[i, 0]
             yi = pos[i, 1]
+            p0 = phi[i, 0]
+            p1 = phi[i, 1]
             for q in range(ptr[i], end[i]):
                 j = idx[q]
-                if not src[j]:
-                    continue
                 dx = min_image(pos[j, 0] - xi, period[0])
                 dy = min_image(pos[j, 1] - yi, period[1])
                 w = weight_r2(dx * dx + dy * dy, re)
-                if w == 0.0:
-                    continue
-                s0 += (phi[j, 0] - phi[i, 0]) * w
-                s1 += (phi[j, 1] - phi[i, 1]) * w
+                w = w if src[j] else 0.0
+                s0 += (phi[j, 0] - p0) * w
+                s1 += (phi[j, 1] - p1) * w
             out[i, 0] = s0 * coef
             out[i, 1] = s1 * coef
     return out
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``laplacian`` in any dimension, of any number of components (the 3D velocity's sums in scalars)."""
     n, dim = pos.shape
@@ -296,13 +317,10 @@ def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
                 s0 = 0.0
                 s1 = 0.0
                 s2 = 0.0
-                for q in range(ptr[i], end[i]):
+                for q in range(ptr[i], end[i]):  # no branch (as _laplacian_2d's)
                     j = idx[q]
-                    if not src[j]:
-                        continue
                     w = weight_r2(distance2(pos, i, j, period), re)
-                    if w == 0.0:
-                        continue
+                    w = w if src[j] else 0.0
                     s0 += (phi[j, 0] - phi[i, 0]) * w
                     s1 += (phi[j, 1] - phi[i, 1]) * w
                     s2 += (phi[j, 2] - phi[i, 2]) * w
@@ -315,6 +333,8 @@ def _laplacian_nd(pos, phi, ptr, end, idx, re, coef, src, dst, period):
                 if not src[j]:
                     continue
                 r2 = distance2(pos, i, j, period)
+                if not r2 < re * re:  # a branch: this loop does not vectorise
+                    continue
                 w = weight_r2(r2, re)
                 if w == 0.0:
                     continue
@@ -355,6 +375,8 @@ def laplacian_corrected(pos, phi, grad, ptr, end, idx, re, src, dst, period):
                 if not src[j]:
                     continue
                 r2 = separation(pos, i, j, period, d)
+                if not r2 < re * re:  # a branch: this loop does not vectorise
+                    continue
                 w = weight_r2(r2, re)
                 if w == 0.0:
                     continue
@@ -403,6 +425,8 @@ def gradient(pos, phi, ptr, end, idx, re, coef, src, dst, period, use_min):
                 if not src[j]:
                     continue
                 r2 = separation(pos, i, j, period, d)
+                if not r2 < re * re:  # a branch: this loop does not vectorise
+                    continue
                 w = weight_r2(r2, re)
                 if w == 0.0:
                     continue
@@ -492,6 +516,8 @@ def weighted_average(points, pos, values, re, src, period):
             for a in range(dim):
                 d = min_image(pos[i, a] - points[p, a], period[a])
                 r2 += d * d
+            if not r2 < re * re:  # num[i], den[i] stay 0 (and no square root beyond re)
+                continue
             w = weight_r2(r2, re)
             num[i] = w * values[i]
             den[i] = w
@@ -536,10 +562,17 @@ def divergence_term(u, i, j, dx, dy, dz, w, r2):
     (r_ij = (dx, dy) in 2D, (dx, dy, dz) in 3D), for ``divergence`` and
     ``number_density_count_and_divergence``."""
     if u.shape[1] == 2:
-        dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy
-    else:
-        dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy + (u[j, 2] - u[i, 2]) * dz
-    return dot * w / r2
+        return divergence_term_2d(u, i, j, dx, dy, w, r2)
+    dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy + (u[j, 2] - u[i, 2]) * dz
+    return dot * w / (r2 if r2 > 0.0 else 1.0)  # w = 0 at r = 0: a zero, not 0/0, where the loop has no branch
+
+
+@nb.njit(cache=True, inline="always")
+def divergence_term_2d(u, i, j, dx, dy, w, r2):
+    """``divergence_term`` of a 2D field, without the test of its width (a pair loop with a load
+    under that test does not vectorise)."""
+    dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy
+    return dot * w / (r2 if r2 > 0.0 else 1.0)  # w = 0 at r = 0: a zero, not 0/0
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
@@ -560,6 +593,8 @@ def divergence(pos, u, ptr, end, idx, re, coef, src, dst, period):
                 if not src[j]:
                     continue
                 dx, dy, dz, r2 = offset_and_distance2(pos, i, j, period)
+                if not r2 < re * re:  # a branch: this loop does not vectorise
+                    continue
                 w = weight_r2(r2, re)
                 if w > 0.0:
                     s += divergence_term(u, i, j, dx, dy, dz, w, r2)
@@ -990,22 +1025,12 @@ def _normal_rows(col, val, start, stop, x, lo, hi, bt):
             a1 = 0.0
             b0 = 0.0
             b1 = 0.0
-            k = start[r]
-            e = stop[r]
-            while k + ONE < e:
-                xa = x[col[k]]
-                xb = x[col[k + ONE]]
-                a0 += val[k, 0] * xa
-                a1 += val[k, 1] * xa
-                b0 += val[k + ONE, 0] * xb
-                b1 += val[k + ONE, 1] * xb
-                k += two
-            if k < e:
+            for k in range(start[r], stop[r]):  # vectorised and interleaved by LLVM (jit.FASTMATH)
                 xa = x[col[k]]
                 a0 += val[k, 0] * xa
                 a1 += val[k, 1] * xa
-            g0 = a0 + b0
-            g1 = a1 + b1
+            g0 = a0
+            g1 = a1
             for k in range(start[r], stop[r]):
                 bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1
     else:  # 3D: one chain (two were 1.04x at 3D 100 k, whose product waits on memory instead)
@@ -1022,7 +1047,7 @@ def _normal_rows(col, val, start, stop, x, lo, hi, bt):
                 bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1 + val[k, 2] * g2
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def blocks_normal_apply_into(col, val, start, stop, x, damp2, buf, out):
     """out = G^T G x + damp2 x in one pass over G's entries (G as for ``blocks_apply``): each row's
     (G x)_r is formed and scattered back through the same entries at once, each of the
@@ -1070,7 +1095,7 @@ def blocks_column_norms2(col, val, start, stop, buf):
 def number_density_with_gradient(pos, ptr, end, idx, re, src, dst, period):
     """(n_i, grad_i n) on the ``dst`` particles, both over the ``src`` neighbours within re, in one
     pass: n_i = sum_j w(|r_ij|) (as :func:`number_density` with src = every particle, the same
-    sum term for term) and grad_i n = sum_j re r_ij / |r_ij|^3, the exact gradient of n with
+    terms, summed in another order: to rounding) and grad_i n = sum_j re r_ij / |r_ij|^3, the exact gradient of n with
     respect to r_i, pointing to the crowded side (r_ij = r_j - r_i). Zero off ``dst``."""
     n, dim = pos.shape
     nd = np.zeros(n)
@@ -1131,6 +1156,8 @@ def deformation_jacobian(pos_old, pos_new, ptr, end, idx, re, src, dst, period):
                     d0[k] = dd
                     d1[k] = min_image(pos_new[j, k] - pos_new[i, k], period[k])
                     r2 += dd * dd
+                if not r2 < re * re:  # a branch: this loop does not vectorise
+                    continue
                 w = weight_r2(r2, re)
                 if w == 0.0:
                     continue
@@ -1166,17 +1193,13 @@ def _gradient_renormalised_row_2d(pos, phi, ptr, end, idx, re, coef, src, period
     m00 = 0.0
     m01 = 0.0
     m11 = 0.0
-    for q in range(ptr[i], end[i]):
+    for q in range(ptr[i], end[i]):  # no branch: runs four pairs at a time (jit.FASTMATH)
         j = idx[q]
-        if not src[j]:
-            continue
         dx = min_image(pos[j, 0] - xi, period[0])
         dy = min_image(pos[j, 1] - yi, period[1])
         r2 = dx * dx + dy * dy
         w = weight_r2(r2, re)
-        if w == 0.0:
-            continue
-        t = w / r2  # one division a neighbour
+        t = (w if src[j] else 0.0) / (r2 if r2 > 0.0 else 1.0)  # one division a neighbour; 0 outside re or src
         f = (phi[j] - phi[i]) * t
         g0 += f * dx
         g1 += f * dy
@@ -1206,7 +1229,7 @@ def gradient_renormalised(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     return kernel(pos, phi, ptr, end, idx, re, coef, src, dst, period)
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``gradient_renormalised`` in 2D (``_gradient_renormalised_row_2d`` row by row)."""
     n = pos.shape[0]
@@ -1220,7 +1243,7 @@ def _gradient_renormalised_2d(pos, phi, ptr, end, idx, re, coef, src, dst, perio
     return out
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _gradient_renormalised_3d(pos, phi, ptr, end, idx, re, coef, src, dst, period):
     """``gradient_renormalised`` in 3D (``_gradient_renormalised_row_3d`` row by row)."""
     n = pos.shape[0]
@@ -1252,18 +1275,14 @@ def _gradient_renormalised_row_3d(pos, phi, ptr, end, idx, re, coef, src, period
     m11 = 0.0
     m12 = 0.0
     m22 = 0.0
-    for q in range(ptr[i], end[i]):
+    for q in range(ptr[i], end[i]):  # no branch: runs four pairs at a time (jit.FASTMATH)
         j = idx[q]
-        if not src[j]:
-            continue
         dx = min_image(pos[j, 0] - xi, period[0])
         dy = min_image(pos[j, 1] - yi, period[1])
         dz = min_image(pos[j, 2] - zi, period[2])
         r2 = dx * dx + dy * dy + dz * dz
         w = weight_r2(r2, re)
-        if w == 0.0:
-            continue
-        t = w / r2  # one division a neighbour
+        t = (w if src[j] else 0.0) / (r2 if r2 > 0.0 else 1.0)  # one division a neighbour; 0 outside re or src
         f = (phi[j] - phi[i]) * t
         g0 += f * dx
         g1 += f * dy

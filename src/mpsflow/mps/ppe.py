@@ -18,7 +18,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..jit import CHUNKS, ONE, PARALLEL, chunk_count, chunk_range, unsigned
+from ..jit import CHUNKS, FASTMATH, ONE, PARALLEL, chunk_count, chunk_range, unsigned
 from ..neighbors import distance2, min_image
 from .operators import (blocks_apply, blocks_apply_transpose, blocks_column_norms2, blocks_normal_apply,
                         blocks_normal_apply_into, scatter_buffer, weight_r2)
@@ -82,6 +82,8 @@ def _fill(pos, ptr, end, idx, re, unknown, dirichlet, period, coef, diag_add, ro
                 if uj < 0 and not dirichlet[j]:
                     continue
                 r2 = distance2(pos, i, j, period)
+                if not r2 < re * re:  # skip the weight's square root beyond re
+                    continue
                 w = weight_r2(r2, re)
                 if w == 0.0:
                     continue
@@ -125,6 +127,8 @@ def neumann_wall_source(pos, ptr, end, idx, re, unknown, dirichlet, rows, period
                 d = min_image(pos[j, a] - pos[i, a], period[a])
                 r2 += d * d
                 gd -= rho0_g[a] * d  # rho0 g.(r_i - r_j)
+            if not r2 < re * re:  # skip the weight's square root beyond re
+                continue
             w = weight_r2(r2, re)
             if w == 0.0:
                 continue
@@ -271,7 +275,7 @@ def _spread_run(c):
     return ((c // per) * 5 % RUNS) * per + c % per
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _matvec_dot_blocks(indptr, indices, data, p, q, part):
     """q = A p (CSR) and part[b] = the sum of p_i q_i over the b-th of CHUNKS fixed row blocks, the
     blocks taken in ``_spread_run`` order (the sums, and their order, the same)."""
@@ -289,7 +293,7 @@ def _matvec_dot_blocks(indptr, indices, data, p, q, part):
         part[b] = acc
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _cg_update(y, r, p, q, dinv, a, part):
     """One update of Jacobi-preconditioned CG (eq 41's ``pcg_jacobi``, the real pressure's
     ``_damped_normal_cg``): y += a p, r -= a q, and over each of CHUNKS fixed blocks
@@ -310,7 +314,7 @@ def _cg_update(y, r, p, q, dinv, a, part):
         part[c, 1] = rr
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=FASTMATH)
 def _residual_dots(r, dinv):
     """(r . z, r . r) with z = dinv r, summed over the CHUNKS fixed blocks of ``_cg_update`` in
     block order (a CG's start)."""
@@ -329,7 +333,7 @@ def _residual_dots(r, dinv):
     return rz, rr
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def _cg_direction(p, r, dinv, beta):
     """p = z + beta p with z = dinv r (Jacobi's preconditioned residual)."""
     m = p.shape[0]
