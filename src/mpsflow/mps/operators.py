@@ -185,7 +185,6 @@ def number_density_and_count(pos, ptr, end, idx, re, period):
     return out, cnt
 
 
-@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef, src, dst, period):
     """(n_i, c_i, <div u>_i) in one pass over the neighbour list: the particle number density
     n_i = sum_{j != i} w(|r_ij|) (all particle kinds; Koshizuka & Oka 1996), the number c_i of
@@ -195,11 +194,24 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
 
         <div u>_i = (d/n0) sum_j (u_j - u_i) . r_ij / |r_ij|^2 w(r_ij),  ``coef`` = d/n0,
 
-    zero off ``dst``. Where re_div = re (the default re_number_density = re_gradient) each weight
-    serves both sums: the step's source (eq 41's right side, ``MPSSimulation.source``) takes its
-    divergence of V* at U* with n* (2D 5 k 0.73x, 3D 100 k 0.76-0.79x the time of the two passes;
-    the same bits). ``number_density_and_count`` and ``divergence`` are the two passes: each part
-    alone runs faster in its own kernel (the number density 0.70x, the divergence 0.79x at 2D 5 k)."""
+    zero off ``dst``. The step's source (eq 41's right side, ``MPSSimulation.source``) takes its
+    divergence of V* at U* with n* in this one pass (2D 5 k 0.73x, 3D 100 k 0.76-0.79x the time of
+    the two passes, twenty-third session). The divergence's weight is taken apart even where
+    re_div = re (the default re_number_density = re_gradient): in the vectorised loop the shared
+    weight, selected, ran no faster (2D 5 k, twenty-fifth session). ``number_density_and_count`` and ``divergence`` are the two passes: each part
+    alone runs faster in its own kernel (the number density 0.70x, the divergence 0.79x at 2D 5 k).
+
+    2D and 3D are separate compiled kernels, written out and without a branch in the pair loop
+    (a neighbour outside ``src`` adds a zero weight), so that each runs four pairs at a time
+    (``jit.FASTMATH``; a load under a dimension test inside the loop kept it scalar) and a case
+    compiles only its own (both in one kernel: 2 s more of cold compile)."""
+    kernel = _number_density_count_and_divergence_2d if pos.shape[1] == 2 else _number_density_count_and_divergence_3d
+    return kernel(pos, ptr, end, idx, re, u, re_div, coef, src, dst, period)
+
+
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
+def _number_density_count_and_divergence_2d(pos, ptr, end, idx, re, u, re_div, coef, src, dst, period):
+    """``number_density_count_and_divergence`` in 2D."""
     n = pos.shape[0]
     out = np.zeros(n)
     cnt = np.zeros(n, np.int64)
@@ -213,11 +225,9 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
             c = 0
             sd = 0.0
             di = dst[i]
-            # the pair loops have no branch (jit.FASTMATH): a neighbour outside src adds 0; the
-            # 2D loop is written out (a load under the 3D test inside the loop keeps it scalar)
-            if di and pos.shape[1] == 2:
-                xi = pos[i, 0]
-                yi = pos[i, 1]
+            xi = pos[i, 0]
+            yi = pos[i, 1]
+            if di:
                 for q in range(ptr[i], end[i]):
                     j = idx[q]
                     dx = min_image(pos[j, 0] - xi, period[0])
@@ -227,17 +237,58 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
                     c += (r2 < re2) & (r2 > 0.0)
                     wd = weight_r2(r2, re_div)
                     sd += divergence_term_2d(u, i, j, dx, dy, wd if src[j] else 0.0, r2)
-            elif di:
+            else:
                 for q in range(ptr[i], end[i]):
                     j = idx[q]
-                    dx, dy, dz, r2 = offset_and_distance2(pos, i, j, period)
+                    dx = min_image(pos[j, 0] - xi, period[0])
+                    dy = min_image(pos[j, 1] - yi, period[1])
+                    r2 = dx * dx + dy * dy
+                    s += weight_r2(r2, re)
+                    c += (r2 < re2) & (r2 > 0.0)
+            out[i] = s
+            cnt[i] = c
+            if di:
+                div[i] = coef * sd
+    return out, cnt, div
+
+
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
+def _number_density_count_and_divergence_3d(pos, ptr, end, idx, re, u, re_div, coef, src, dst, period):
+    """``number_density_count_and_divergence`` in 3D."""
+    n = pos.shape[0]
+    out = np.zeros(n)
+    cnt = np.zeros(n, np.int64)
+    div = np.zeros(n)
+    nc = chunk_count(n)
+    re2 = re * re
+    for b in nb.prange(nc):  # spread blocks: the particles without a row (dummies) are numbered last
+        first, last = chunk_range(b, n, nc)
+        for i in range(np.uint64(first), np.uint64(last)):
+            s = 0.0
+            c = 0
+            sd = 0.0
+            di = dst[i]
+            xi = pos[i, 0]
+            yi = pos[i, 1]
+            zi = pos[i, 2]
+            if di:
+                for q in range(ptr[i], end[i]):
+                    j = idx[q]
+                    dx = min_image(pos[j, 0] - xi, period[0])
+                    dy = min_image(pos[j, 1] - yi, period[1])
+                    dz = min_image(pos[j, 2] - zi, period[2])
+                    r2 = dx * dx + dy * dy + dz * dz
                     s += weight_r2(r2, re)
                     c += (r2 < re2) & (r2 > 0.0)
                     wd = weight_r2(r2, re_div)
-                    sd += divergence_term(u, i, j, dx, dy, dz, wd if src[j] else 0.0, r2)
+                    sd += divergence_term_3d(u, i, j, dx, dy, dz, wd if src[j] else 0.0, r2)
             else:
                 for q in range(ptr[i], end[i]):
-                    r2 = distance2(pos, i, idx[q], period)
+                    j = idx[q]
+                    dx = min_image(pos[j, 0] - xi, period[0])
+                    dy = min_image(pos[j, 1] - yi, period[1])
+                    dz = min_image(pos[j, 2] - zi, period[2])
+                    r2 = dx * dx + dy * dy + dz * dz
                     s += weight_r2(r2, re)
                     c += (r2 < re2) & (r2 > 0.0)
             out[i] = s
@@ -563,8 +614,7 @@ def divergence_term(u, i, j, dx, dy, dz, w, r2):
     ``number_density_count_and_divergence``."""
     if u.shape[1] == 2:
         return divergence_term_2d(u, i, j, dx, dy, w, r2)
-    dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy + (u[j, 2] - u[i, 2]) * dz
-    return dot * w / (r2 if r2 > 0.0 else 1.0)  # w = 0 at r = 0: a zero, not 0/0, where the loop has no branch
+    return divergence_term_3d(u, i, j, dx, dy, dz, w, r2)
 
 
 @nb.njit(cache=True, inline="always")
@@ -572,7 +622,14 @@ def divergence_term_2d(u, i, j, dx, dy, w, r2):
     """``divergence_term`` of a 2D field, without the test of its width (a pair loop with a load
     under that test does not vectorise)."""
     dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy
-    return dot * w / (r2 if r2 > 0.0 else 1.0)  # w = 0 at r = 0: a zero, not 0/0
+    return dot * w / (r2 if r2 > 0.0 else 1.0)  # w = 0 at r = 0: a zero, not 0/0, where the loop has no branch
+
+
+@nb.njit(cache=True, inline="always")
+def divergence_term_3d(u, i, j, dx, dy, dz, w, r2):
+    """``divergence_term`` of a 3D field (as ``divergence_term_2d``)."""
+    dot = (u[j, 0] - u[i, 0]) * dx + (u[j, 1] - u[i, 1]) * dy + (u[j, 2] - u[i, 2]) * dz
+    return dot * w / (r2 if r2 > 0.0 else 1.0)
 
 
 @nb.njit(cache=True, parallel=PARALLEL)
