@@ -1071,23 +1071,18 @@ def blocks_apply_transpose(col, val, start, stop, y, buf):
 def _normal_rows(col, val, start, stop, x, lo, hi, bt):
     """bt[col[k]] += val[k, :] . (G x)_r over the rows lo..hi-1 and their entries k: the scatter of
     ``blocks_normal_apply``, with (G x)_r held in scalars (2D and 3D written out: a dim-vector
-    made per chunk and indexed in the loop cost 2.3x the time of the whole product). In 2D (G x)_r
-    is summed as two partial sums, the row's even and its odd entries, so that two chains of
-    additions run side by side (one chain waited on each addition's latency: 2D 5 k 0.85x the
-    product's time)."""
-    two = np.uint64(2)
+    made per chunk and indexed in the loop cost 2.3x the time of the whole product). (G x)_r's
+    loop is a plain sum, which ``jit.FASTMATH`` lets LLVM vectorise and split into independent
+    chains itself (until the twenty-fourth session the 2D sum was split by hand into its even
+    and odd entries, two chains: 0.85x the one chain's time then); the scatter stays scalar."""
     if val.shape[1] == 2:
         for r in range(lo, hi):
-            a0 = 0.0
-            a1 = 0.0
-            b0 = 0.0
-            b1 = 0.0
-            for k in range(start[r], stop[r]):  # vectorised and interleaved by LLVM (jit.FASTMATH)
+            g0 = 0.0
+            g1 = 0.0
+            for k in range(start[r], stop[r]):
                 xa = x[col[k]]
-                a0 += val[k, 0] * xa
-                a1 += val[k, 1] * xa
-            g0 = a0
-            g1 = a1
+                g0 += val[k, 0] * xa
+                g1 += val[k, 1] * xa
             for k in range(start[r], stop[r]):
                 bt[col[k]] += val[k, 0] * g0 + val[k, 1] * g1
     else:  # 3D: one chain (two were 1.04x at 3D 100 k, whose product waits on memory instead)
