@@ -224,30 +224,20 @@ def _number_density_count_and_divergence_2d(pos, ptr, end, idx, re, u, re_div, c
             s = 0.0
             c = 0
             sd = 0.0
-            di = dst[i]
             xi = pos[i, 0]
             yi = pos[i, 1]
-            if di:
-                for q in range(ptr[i], end[i]):
-                    j = idx[q]
-                    dx = min_image(pos[j, 0] - xi, period[0])
-                    dy = min_image(pos[j, 1] - yi, period[1])
-                    r2 = dx * dx + dy * dy
-                    s += weight_r2(r2, re)
-                    c += (r2 < re2) & (r2 > 0.0)
-                    wd = weight_r2(r2, re_div)
-                    sd += divergence_term_2d(u, i, j, dx, dy, wd if src[j] else 0.0, r2)
-            else:
-                for q in range(ptr[i], end[i]):
-                    j = idx[q]
-                    dx = min_image(pos[j, 0] - xi, period[0])
-                    dy = min_image(pos[j, 1] - yi, period[1])
-                    r2 = dx * dx + dy * dy
-                    s += weight_r2(r2, re)
-                    c += (r2 < re2) & (r2 > 0.0)
+            for q in range(ptr[i], end[i]):  # the divergence summed on every row, kept on dst's
+                j = idx[q]
+                dx = min_image(pos[j, 0] - xi, period[0])
+                dy = min_image(pos[j, 1] - yi, period[1])
+                r2 = dx * dx + dy * dy
+                s += weight_r2(r2, re)
+                c += (r2 < re2) & (r2 > 0.0)
+                wd = weight_r2(r2, re_div)
+                sd += divergence_term_2d(u, i, j, dx, dy, wd if src[j] else 0.0, r2)
             out[i] = s
             cnt[i] = c
-            if di:
+            if dst[i]:
                 div[i] = coef * sd
     return out, cnt, div
 
@@ -267,33 +257,22 @@ def _number_density_count_and_divergence_3d(pos, ptr, end, idx, re, u, re_div, c
             s = 0.0
             c = 0
             sd = 0.0
-            di = dst[i]
             xi = pos[i, 0]
             yi = pos[i, 1]
             zi = pos[i, 2]
-            if di:
-                for q in range(ptr[i], end[i]):
-                    j = idx[q]
-                    dx = min_image(pos[j, 0] - xi, period[0])
-                    dy = min_image(pos[j, 1] - yi, period[1])
-                    dz = min_image(pos[j, 2] - zi, period[2])
-                    r2 = dx * dx + dy * dy + dz * dz
-                    s += weight_r2(r2, re)
-                    c += (r2 < re2) & (r2 > 0.0)
-                    wd = weight_r2(r2, re_div)
-                    sd += divergence_term_3d(u, i, j, dx, dy, dz, wd if src[j] else 0.0, r2)
-            else:
-                for q in range(ptr[i], end[i]):
-                    j = idx[q]
-                    dx = min_image(pos[j, 0] - xi, period[0])
-                    dy = min_image(pos[j, 1] - yi, period[1])
-                    dz = min_image(pos[j, 2] - zi, period[2])
-                    r2 = dx * dx + dy * dy + dz * dz
-                    s += weight_r2(r2, re)
-                    c += (r2 < re2) & (r2 > 0.0)
+            for q in range(ptr[i], end[i]):  # as the 2D kernel's
+                j = idx[q]
+                dx = min_image(pos[j, 0] - xi, period[0])
+                dy = min_image(pos[j, 1] - yi, period[1])
+                dz = min_image(pos[j, 2] - zi, period[2])
+                r2 = dx * dx + dy * dy + dz * dz
+                s += weight_r2(r2, re)
+                c += (r2 < re2) & (r2 > 0.0)
+                wd = weight_r2(r2, re_div)
+                sd += divergence_term_3d(u, i, j, dx, dy, dz, wd if src[j] else 0.0, r2)
             out[i] = s
             cnt[i] = c
-            if di:
+            if dst[i]:
                 div[i] = coef * sd
     return out, cnt, div
 
