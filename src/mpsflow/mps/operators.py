@@ -927,7 +927,7 @@ def _copy_block_rows(col, val, start, stop, new_start, new_col, new_val):
                 k += ONE
 
 
-@nb.njit(cache=True, parallel=PARALLEL)
+@nb.njit(cache=True, parallel=PARALLEL, fastmath=FASTMATH)
 def blocks_apply(col, val, start, stop, x):
     """(G x)[r, :] = sum_k val[k, :] x[col[k]]: the block matrix of ``gradient_matrix_blocks``."""
     nr = stop.shape[0]
