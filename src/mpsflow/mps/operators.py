@@ -198,8 +198,10 @@ def number_density_count_and_divergence(pos, ptr, end, idx, re, u, re_div, coef,
     divergence of V* at U* with n* in this one pass (2D 5 k 0.73x, 3D 100 k 0.76-0.79x the time of
     the two passes, twenty-third session). The divergence's weight is taken apart even where
     re_div = re (the default re_number_density = re_gradient): in the vectorised loop the shared
-    weight, selected, ran no faster (2D 5 k, twenty-fifth session). ``number_density_and_count`` and ``divergence`` are the two passes: each part
-    alone runs faster in its own kernel (the number density 0.70x, the divergence 0.79x at 2D 5 k).
+    weight, selected, ran no faster (2D 5 k, twenty-fifth session); so is the divergence on the
+    rows off ``dst`` (kept zero there), which costs no measurable time and spares a second loop.
+    ``number_density_and_count`` and ``divergence`` are the two passes: each part alone runs
+    faster in its own kernel (the number density 0.70x, the divergence 0.79x at 2D 5 k).
 
     2D and 3D are separate compiled kernels, written out and without a branch in the pair loop
     (a neighbour outside ``src`` adds a zero weight), so that each runs four pairs at a time
