@@ -16,10 +16,17 @@ from ..neighbors import distance2, min_image, offset_and_distance2
 
 
 @nb.njit(cache=True, inline="always")
+def weight_inside(r, re):
+    """The MPS weight's formula re/r - 1 (Koshizuka & Oka 1996), without its range 0 < r < re
+    (``weight`` and ``weight_r2`` apply it, one with a branch, one by a selected zero)."""
+    return re / r - 1.0
+
+
+@nb.njit(cache=True, inline="always")
 def weight(r, re):
     """MPS weight w(r) = re/r - 1 for 0 < r < re, else 0 (Koshizuka & Oka 1996)."""
     if r < re and r > 0.0:
-        return re / r - 1.0
+        return weight_inside(r, re)
     return 0.0
 
 
@@ -30,7 +37,7 @@ def weight_r2(r2, re):
     0 < r < re), so that a pair loop compiled with ``jit.FASTMATH`` runs four pairs at a time.
     (In a loop that does not vectorise, a branch that skips the square root for the pairs beyond
     re is the faster: 1.48x on the viscous Laplacian, twenty-fourth session.)"""
-    w = re / np.sqrt(r2) - 1.0
+    w = weight_inside(np.sqrt(r2), re)
     return w if (r2 < re * re) & (r2 > 0.0) else 0.0
 
 
